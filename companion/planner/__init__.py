@@ -1,0 +1,1 @@
+"""The FPID-APFM planner: pure, synchronous, no I/O and no clock."""

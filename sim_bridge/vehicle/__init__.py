@@ -1,0 +1,1 @@
+"""Vehicle plants (pure): point mass and 6-DOF quadrotor."""

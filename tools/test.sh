@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# The whole test suite on a fresh machine: sets up .venv with the dev extras, makes sure
+# the services the integration tests need are installed, then runs ruff, mypy and pytest.
+# Extra arguments go to pytest (e.g. `tools/test.sh -m slow`, `tools/test.sh -k fuzzy`).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+tools/bootstrap.sh dev plot
+# Mosquitto: the MQTT tests start their own broker on a free port from this binary.
+if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
+    echo "installing mosquitto (apt-get)" >&2
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto) >&2
+fi
+echo "== ruff"
+.venv/bin/ruff check companion sim_bridge tests tools
+echo "== mypy"
+.venv/bin/mypy
+echo "== pytest"
+.venv/bin/python -m pytest "$@"
