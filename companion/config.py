@@ -29,9 +29,11 @@ M = TypeVar("M", bound=BaseModel)
 
 
 class StrictModel(BaseModel):
-    """Base for configuration: unknown keys are errors, values are immutable once loaded."""
+    """Base for configuration: unknown keys, NaN and inf are errors; values are immutable."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
 
 def format_validation_error(exc: ValidationError) -> list[str]:

@@ -46,15 +46,23 @@ class MeanVariationWind:
     """Mean wind plus a seeded per-axis Gauss-Markov variation."""
 
     def __init__(self, config: WindConfig, seed: int) -> None:
-        self._mean = np.asarray(config.mean_ned_mps, dtype=np.float64)
-        self._std = np.asarray(config.variation_std_ned_mps, dtype=np.float64)
-        if np.any(self._std < 0) or not np.all(np.isfinite(self._std)):
+        self._mean = [float(x) for x in config.mean_ned_mps]
+        self._std = [float(x) for x in config.variation_std_ned_mps]
+        if any(not (math.isfinite(x) and x >= 0.0) for x in self._std):
             raise ValueError("variation_std_ned_mps must be finite and >= 0")
         self._tau = config.correlation_time_s
         self._rng = np.random.default_rng(seed)
         # start in the stationary distribution so there is no warm-up transient
-        self._v = self._std * self._rng.standard_normal(3)
+        n0 = self._rng.standard_normal(3).tolist()
+        self._v = [self._std[k] * n0[k] for k in range(3)]
         self._t: float | None = None
+        self._noise: list[list[float]] = []
+
+    def _normal3(self) -> list[float]:
+        # standard normals drawn in blocks: the same stream as one draw at a time
+        if not self._noise:
+            self._noise = self._rng.standard_normal((1024, 3)).tolist()[::-1]
+        return self._noise.pop()
 
     def sample(self, t_s: float, position_ned_m: FloatArray) -> FloatArray:  # noqa: ARG002
         if self._t is None:
@@ -64,11 +72,14 @@ class MeanVariationWind:
             raise ValueError(f"wind sampled backwards in time ({t_s} < {self._t})")
         if dt > 0.0:
             a = math.exp(-dt / self._tau)
-            self._v = a * self._v + self._std * math.sqrt(1.0 - a * a) * self._rng.standard_normal(
-                3
-            )
+            b = math.sqrt(1.0 - a * a)
+            n = self._normal3()
+            v, sd = self._v, self._std
+            self._v = [a * v[k] + sd[k] * b * n[k] for k in range(3)]
             self._t = t_s
-        return self._mean + self._v
+        m = self._mean
+        v = self._v
+        return np.array((m[0] + v[0], m[1] + v[1], m[2] + v[2]))
 
 
 def build_wind(config: WindConfig, scenario_seed: int) -> MeanVariationWind:

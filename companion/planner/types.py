@@ -123,4 +123,5 @@ class ObstacleSet:
         rel = point_ned_m - self.center_ned_m
         dz = np.clip(rel[:, 2], -self.half_height_m, self.half_height_m)
         rel[:, 2] -= dz
-        return np.sqrt(np.einsum("ij,ij->i", rel, rel)) - self.radius_m
+        dist: FloatArray = np.sqrt(np.einsum("ij,ij->i", rel, rel))
+        return dist - self.radius_m

@@ -1,0 +1,300 @@
+"""Limits on every setpoint, and the cylindrical geofence (paper section 2.3).
+
+Acceleration (NED, m/s^2, the kinematic acceleration the setpoint asks for). The specific
+thrust the vehicle must produce is ``f = a - g e_z`` (e_z points down), so
+``|f| = sqrt(a_xy^2 + (g - a_z)^2)``. The limits, applied in this order, each only clamping
+``a_z`` into its interval or shrinking ``|a_xy|`` (never turning it):
+
+1. vertical: ``-a_up <= a_z <= a_down``, where ``a_up = min(max_accel_up, f_max - g)`` and
+   ``f_max = k_t V_max / m`` is eq 3's thrust bound as a specific force (times a margin
+   kept for attitude control);
+2. lateral acceleration, eq 4: ``|a_xy| <= a_lat_max``;
+3. tilt: the thrust vector leans ``atan(|a_xy| / (g - a_z))``, so
+   ``|a_xy| <= (g - a_z) tan(tilt_max)``;
+4. thrust, eq 3: ``|a_xy| <= sqrt(f_max^2 - (g - a_z)^2)`` (vertical keeps priority: the
+   altitude is the safety-critical axis).
+
+Velocity: ``|v_xy| <= v_h_max`` (scaled, direction kept), ``-v_up <= v_z <= v_down``.
+
+Geofence: a vertical cylinder (centre, radius) between two altitudes, with a margin. A
+setpoint never asks for more outward speed than the vehicle can brake to zero before the
+margin: ``v_out <= sqrt(2 a_brake dist)``; at or beyond the margin it asks for inward
+motion. ``a_brake`` is a fraction of the limited accelerations, so the braking is within
+limits too.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+from pydantic import Field, model_validator
+
+from companion.config import StrictModel
+
+__all__ = [
+    "GRAVITY_MPS2",
+    "FenceClip",
+    "GeofenceConfig",
+    "Limits",
+    "LimitsConfig",
+    "fence_limit_velocity",
+    "limit_accel",
+    "limit_velocity",
+    "setpoint_violations",
+]
+
+GRAVITY_MPS2 = 9.80665
+
+
+class LimitsConfig(StrictModel):
+    """Dynamic limits of the vehicle, enforced on every setpoint."""
+
+    max_speed_horizontal_mps: float = Field(8.0, gt=0, description="m/s")
+    max_speed_up_mps: float = Field(3.0, gt=0, description="m/s")
+    max_speed_down_mps: float = Field(2.0, gt=0, description="m/s")
+    max_accel_lateral_mps2: float = Field(4.0, gt=0, description="eq 4, m/s^2")
+    max_accel_up_mps2: float = Field(4.0, gt=0, description="m/s^2 (also capped by thrust)")
+    max_accel_down_mps2: float = Field(
+        3.0, gt=0, lt=GRAVITY_MPS2, description="m/s^2, < g so thrust stays positive"
+    )
+    max_tilt_deg: float = Field(35.0, gt=0, lt=80, description="max roll/tilt angle, deg")
+    mass_kg: float = Field(1.5, gt=0, description="vehicle mass, kg")
+    thrust_coefficient_n_per_v: float = Field(
+        2.0, gt=0, description="eq 3's k_t: total thrust per volt of motor voltage, N/V"
+    )
+    max_voltage_v: float = Field(16.8, gt=0, description="eq 3's V_max, V")
+    thrust_margin: float = Field(
+        0.8, gt=0, le=1, description="fraction of eq 3's thrust the planner may use"
+    )
+
+    @property
+    def max_specific_thrust_mps2(self) -> float:
+        """Eq 3 as an acceleration: ``margin * k_t V_max / m``."""
+        return (
+            self.thrust_margin * self.thrust_coefficient_n_per_v * self.max_voltage_v / self.mass_kg
+        )
+
+    @property
+    def effective_accel_up_mps2(self) -> float:
+        return min(self.max_accel_up_mps2, self.max_specific_thrust_mps2 - GRAVITY_MPS2)
+
+    @model_validator(mode="after")
+    def _thrust_can_hover(self) -> LimitsConfig:
+        f = self.max_specific_thrust_mps2
+        if f <= GRAVITY_MPS2 * 1.05:
+            msg = (
+                f"thrust_margin * thrust_coefficient_n_per_v * max_voltage_v / mass_kg = "
+                f"{f:.2f} m/s^2: must exceed 1.05 g so the vehicle can hover and climb"
+            )
+            raise ValueError(msg)
+        return self
+
+
+class GeofenceConfig(StrictModel):
+    """Cylindrical workspace: vertical axis through (north, east), between two altitudes."""
+
+    center_ne_m: tuple[float, float] = Field((0.0, 0.0), description="axis position N, E, m")
+    radius_m: float = Field(50.0, gt=0, description="m")
+    min_altitude_m: float = Field(2.0, ge=0, description="above the local origin, m")
+    max_altitude_m: float = Field(60.0, gt=0, description="above the local origin, m")
+    margin_m: float = Field(1.0, ge=0, description="braking must end this far inside, m")
+    brake_fraction: float = Field(
+        0.5, gt=0, le=1, description="fraction of the accel limits used to plan fence braking"
+    )
+    return_speed_gain_per_s: float = Field(
+        1.0, gt=0, description="inward speed per metre beyond the margin, 1/s"
+    )
+
+    @model_validator(mode="after")
+    def _sane(self) -> GeofenceConfig:
+        if self.max_altitude_m - self.min_altitude_m <= 2 * self.margin_m:
+            msg = "max_altitude_m - min_altitude_m must exceed twice margin_m"
+            raise ValueError(msg)
+        if self.radius_m <= self.margin_m:
+            msg = "radius_m must exceed margin_m"
+            raise ValueError(msg)
+        return self
+
+    def contains(self, north: float, east: float, down: float) -> bool:
+        dn = north - self.center_ne_m[0]
+        de = east - self.center_ne_m[1]
+        alt = -down
+        return (
+            dn * dn + de * de <= self.radius_m * self.radius_m
+            and self.min_altitude_m <= alt <= self.max_altitude_m
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """:class:`LimitsConfig` with the derived constants computed once (hot-path form)."""
+
+    config: LimitsConfig
+    speed_h: float
+    speed_up: float
+    speed_down: float
+    accel_lat: float
+    accel_up: float  # min(max_accel_up, f_max - g)
+    accel_down: float
+    tan_tilt: float
+    f_max: float  # eq 3 as a specific force, margin applied
+
+    @staticmethod
+    def of(cfg: LimitsConfig) -> Limits:
+        return Limits(
+            cfg,
+            cfg.max_speed_horizontal_mps,
+            cfg.max_speed_up_mps,
+            cfg.max_speed_down_mps,
+            cfg.max_accel_lateral_mps2,
+            cfg.effective_accel_up_mps2,
+            cfg.max_accel_down_mps2,
+            math.tan(math.radians(cfg.max_tilt_deg)),
+            cfg.max_specific_thrust_mps2,
+        )
+
+
+def limit_accel(ax: float, ay: float, az: float, lim: Limits) -> tuple[float, float, float]:
+    """Clamp an acceleration setpoint into every limit (see the module docstring)."""
+    if not (math.isfinite(ax) and math.isfinite(ay) and math.isfinite(az)):
+        return 0.0, 0.0, 0.0
+    if az < -lim.accel_up:
+        az = -lim.accel_up
+    elif az > lim.accel_down:
+        az = lim.accel_down
+    vert = GRAVITY_MPS2 - az  # > 0 since max_accel_down < g
+    f_max = lim.f_max
+    cap = min(
+        lim.accel_lat,
+        vert * lim.tan_tilt,
+        math.sqrt(max(f_max * f_max - vert * vert, 0.0)),
+    )
+    h = math.hypot(ax, ay)
+    if h > cap:
+        s = cap / h
+        ax *= s
+        ay *= s
+    return ax, ay, az
+
+
+def limit_velocity(vx: float, vy: float, vz: float, lim: Limits) -> tuple[float, float, float]:
+    """Clamp a velocity setpoint into the speed limits (horizontal scaled, vertical clamped)."""
+    if not (math.isfinite(vx) and math.isfinite(vy) and math.isfinite(vz)):
+        return 0.0, 0.0, 0.0
+    h = math.hypot(vx, vy)
+    cap = lim.speed_h
+    if h > cap:
+        s = cap / h
+        vx *= s
+        vy *= s
+    if vz < -lim.speed_up:
+        vz = -lim.speed_up
+    elif vz > lim.speed_down:
+        vz = lim.speed_down
+    return vx, vy, vz
+
+
+def _allowed_outward(dist: float, a_brake: float, return_gain: float) -> float:
+    """Largest outward speed that can still be braked to zero within ``dist``."""
+    if dist > 0.0:
+        return math.sqrt(2.0 * a_brake * dist)
+    return return_gain * dist  # beyond the margin: negative, i.e. come back in
+
+
+class FenceClip(NamedTuple):
+    """A velocity after the fence, and which fence constraints clipped it."""
+
+    vx: float
+    vy: float
+    vz: float
+    radial_normal: tuple[float, float] | None  # outward unit normal if the wall clipped
+    top: bool  # the ceiling clipped the upward speed
+    bottom: bool  # the floor clipped the downward speed
+
+    @property
+    def clipped(self) -> bool:
+        return self.radial_normal is not None or self.top or self.bottom
+
+
+def fence_limit_velocity(
+    px: float,
+    py: float,
+    pz: float,
+    vx: float,
+    vy: float,
+    vz: float,
+    fence: GeofenceConfig,
+    lim: Limits,
+) -> FenceClip:
+    """Clip the outward components of a velocity setpoint at the fence."""
+    normal: tuple[float, float] | None = None
+    top = bottom = False
+    cx, cy = fence.center_ne_m
+    dx = px - cx
+    dy = py - cy
+    r = math.hypot(dx, dy)
+    gain = fence.return_speed_gain_per_s
+    a_brake_h = fence.brake_fraction * lim.accel_lat
+    if r > 1e-6:
+        ux = dx / r
+        uy = dy / r
+        allowed = _allowed_outward(fence.radius_m - fence.margin_m - r, a_brake_h, gain)
+        v_out = vx * ux + vy * uy
+        if v_out > allowed:
+            corr = v_out - allowed
+            vx -= corr * ux
+            vy -= corr * uy
+            normal = (ux, uy)
+    alt = -pz
+    # top: upward speed (-vz) limited by the distance to the ceiling, braking downward
+    a_brake_top = fence.brake_fraction * lim.accel_down
+    allowed_up = _allowed_outward(fence.max_altitude_m - fence.margin_m - alt, a_brake_top, gain)
+    if -vz > allowed_up:
+        vz = -allowed_up
+        top = True
+    # bottom: downward speed limited by the distance to the floor, braking upward
+    a_brake_bot = fence.brake_fraction * lim.accel_up
+    allowed_down = _allowed_outward(
+        alt - fence.min_altitude_m - fence.margin_m, a_brake_bot, gain
+    )
+    if vz > allowed_down:
+        vz = allowed_down
+        bottom = True
+    return FenceClip(vx, vy, vz, normal, top, bottom)
+
+
+def setpoint_violations(
+    velocity: tuple[float, float, float],
+    accel: tuple[float, float, float],
+    lim: Limits,
+    tol: float = 1e-6,
+) -> list[str]:
+    """Names of the limits a setpoint breaks (empty when it holds every one)."""
+    out: list[str] = []
+    vx, vy, vz = velocity
+    ax, ay, az = accel
+    vals = (vx, vy, vz, ax, ay, az)
+    if not all(math.isfinite(v) for v in vals):
+        return ["non_finite"]
+    g = GRAVITY_MPS2
+    cfg = lim.config
+    if math.hypot(vx, vy) > cfg.max_speed_horizontal_mps + tol:
+        out.append("speed_horizontal")
+    if -vz > cfg.max_speed_up_mps + tol:
+        out.append("speed_up")
+    if vz > cfg.max_speed_down_mps + tol:
+        out.append("speed_down")
+    a_lat = math.hypot(ax, ay)
+    if a_lat > cfg.max_accel_lateral_mps2 + tol:
+        out.append("accel_lateral")
+    if -az > cfg.effective_accel_up_mps2 + tol:
+        out.append("accel_up")
+    if az > cfg.max_accel_down_mps2 + tol:
+        out.append("accel_down")
+    if math.degrees(math.atan2(a_lat, g - az)) > cfg.max_tilt_deg + 1e-4:
+        out.append("tilt")
+    if math.hypot(a_lat, g - az) > cfg.max_specific_thrust_mps2 + tol:
+        out.append("thrust")
+    return out

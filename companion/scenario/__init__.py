@@ -1,0 +1,1 @@
+"""Scenarios (pure): workspace, path, obstacles and their motion, wind, limits; metrics."""
