@@ -1,0 +1,285 @@
+"""Position and velocity loops: a SET_POSITION_TARGET_LOCAL_NED setpoint -> thrust vector.
+
+Runs at the outer-loop rate (``ControllerConfig.outer_loop_rate_hz``), like PX4's
+``mc_pos_control``. Per NED axis the setpoint selects a mode, as PX4 offboard does:
+
+=============================  ====================================================
+finite fields on the axis      control
+=============================  ====================================================
+position (+ velocity, accel)   P on position -> velocity (+ velocity feed-forward)
+velocity (+ accel)             velocity setpoint
+accel only                     the acceleration is used as is (no velocity loop)
+nothing                        hold the position the axis had when it lost its setpoint
+=============================  ====================================================
+
+``hold`` overrides everything: the controller latches a stop point (the current position
+plus the braking distance ``v |v| / (2 a_brake)``) and the current yaw, and holds them.
+Non-finite values (NaN, inf) count as "not commanded".
+
+The velocity setpoint is limited (horizontal norm, climb, descent); the velocity PID with
+acceleration feed-forward gives ``a_sp``; the thrust vector is ``F = m (a_sp - g e_z)``,
+limited in this priority: at least the minimum thrust upward, the vertical part up to the
+maximum thrust less a horizontal margin, then the horizontal part within the tilt limit and
+what is left of the maximum thrust (PX4's ``PositionControl`` priorities). The velocity
+integrator uses back-calculation anti-windup: it integrates ``e - (a_sp - a_achieved)/kp``,
+so it stops growing as soon as the thrust vector is limited.
+"""
+
+from __future__ import annotations
+
+import math
+
+from sim_bridge.control.config import ControllerConfig
+from sim_bridge.control.model import ControlModel
+from sim_bridge.plant import TargetLocalNed
+
+__all__ = ["AxisMode", "PositionController"]
+
+_MAX_ERR_M = 1.0e6  # position errors beyond this are clipped (keeps every value finite)
+
+
+class AxisMode:
+    """Per-axis control mode (plain ints, for speed)."""
+
+    POSITION = 0
+    VELOCITY = 1
+    ACCEL = 2
+
+
+_YAW_ABS = 0
+_YAW_RATE = 1
+_YAW_HOLD = 2
+
+
+def _finite(x: float) -> bool:
+    return math.isfinite(x)
+
+
+class PositionController:
+    """Outer loops of the cascade (module docstring)."""
+
+    def __init__(self, config: ControllerConfig, model: ControlModel, dt_s: float) -> None:
+        if dt_s <= 0:
+            raise ValueError(f"outer loop period must be > 0, got {dt_s}")
+        self._dt = dt_s
+        pos = config.position
+        vel = config.velocity
+        thr = config.thrust
+        self._kp_pos = (pos.kp_xy_per_s, pos.kp_xy_per_s, pos.kp_z_per_s)
+        self._kp_vel = (vel.kp_xy_per_s, vel.kp_xy_per_s, vel.kp_z_per_s)
+        self._ki_vel = (vel.ki_xy_per_s2, vel.ki_xy_per_s2, vel.ki_z_per_s2)
+        self._kd_vel = (vel.kd_xy, vel.kd_xy, vel.kd_z)
+        self._i_lim = (vel.max_integral_xy_mps2, vel.max_integral_xy_mps2, vel.max_integral_z_mps2)
+        self._aff_lim = vel.max_accel_ff_mps2
+        self._vmax_xy = pos.max_speed_xy_mps
+        self._vmax_up = pos.max_climb_mps
+        self._vmax_down = pos.max_descent_mps
+        self._a_brake = pos.brake_accel_mps2
+        self._tan_tilt = math.tan(thr.max_tilt_rad)
+        self._min_frac = thr.min_thrust_fraction
+        self._max_frac = thr.max_thrust_fraction
+        self._xy_margin = thr.xy_margin_fraction
+        self._m = model.mass_kg
+        self._g = model.gravity_mps2
+        self._t_max = self._max_frac * 4.0 * model.mass_kg * model.gravity_mps2
+        self._t_min = 0.0
+        self.set_max_thrust(2.0 * model.mass_kg * model.gravity_mps2)
+        # setpoint, per axis
+        self._mode = [AxisMode.POSITION] * 3
+        self._p_sp = [0.0, 0.0, 0.0]
+        self._v_ff = [0.0, 0.0, 0.0]
+        self._a_ff = [0.0, 0.0, 0.0]
+        self._axis_latched = [False, False, False]
+        self._holding = False
+        self._yaw_mode = _YAW_HOLD
+        self._yaw_sp = 0.0
+        self._yaw_rate = 0.0
+        self._yaw_latched = False
+        # state
+        self._i = [0.0, 0.0, 0.0]
+        self._v_prev: tuple[float, float, float] | None = None
+        self.velocity_setpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.accel_setpoint: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    # -- configuration at run time -------------------------------------------------------
+    def set_max_thrust(self, max_collective_thrust_n: float) -> None:
+        """The collective thrust the rotors can make now (N); the limits are fractions of it."""
+        if not max_collective_thrust_n > 0:
+            raise ValueError(f"max thrust must be > 0, got {max_collective_thrust_n}")
+        self._t_max = self._max_frac * max_collective_thrust_n
+        self._t_min = self._min_frac * max_collective_thrust_n
+
+    def reset_integrals(self) -> None:
+        """Zero the velocity integrators (on the ground, PX4's land detector does this)."""
+        self._i = [0.0, 0.0, 0.0]
+
+    @property
+    def integrals(self) -> tuple[float, float, float]:
+        """The velocity integrators, m/s^2 (NED)."""
+        return (self._i[0], self._i[1], self._i[2])
+
+    @property
+    def modes(self) -> tuple[int, int, int]:
+        """The :class:`AxisMode` of each NED axis."""
+        return (self._mode[0], self._mode[1], self._mode[2])
+
+    @property
+    def yaw_setpoint_rad(self) -> float:
+        return self._yaw_sp
+
+    # -- setpoint ------------------------------------------------------------------------
+    def set_target(
+        self,
+        target: TargetLocalNed,
+        position: tuple[float, float, float],
+        velocity: tuple[float, float, float],
+        yaw_rad: float,
+    ) -> None:
+        """Take a new setpoint; ``position``/``velocity``/``yaw`` are the current state."""
+        if target.hold:
+            if not self._holding:
+                self._latch_hold(position, velocity, yaw_rad)
+            return
+        self._holding = False
+        pt = target.position_m
+        vt = target.velocity_mps
+        at = target.accel_mps2
+        for k in range(3):
+            p = float(pt[k])
+            v = float(vt[k])
+            a = float(at[k])
+            a = min(max(a, -self._aff_lim), self._aff_lim) if _finite(a) else math.nan
+            if _finite(p):
+                self._mode[k] = AxisMode.POSITION
+                self._p_sp[k] = p
+                self._v_ff[k] = v if _finite(v) else 0.0
+                self._a_ff[k] = a if _finite(a) else 0.0
+                self._axis_latched[k] = False
+            elif _finite(v):
+                self._mode[k] = AxisMode.VELOCITY
+                self._v_ff[k] = v
+                self._a_ff[k] = a if _finite(a) else 0.0
+                self._axis_latched[k] = False
+            elif _finite(a):
+                self._mode[k] = AxisMode.ACCEL
+                self._a_ff[k] = a
+                self._axis_latched[k] = False
+            elif not self._axis_latched[k]:
+                self._mode[k] = AxisMode.POSITION
+                self._p_sp[k] = position[k]
+                self._v_ff[k] = 0.0
+                self._a_ff[k] = 0.0
+                self._axis_latched[k] = True
+        yaw = float(target.yaw_rad)
+        rate = float(target.yaw_rate_rps)
+        if _finite(yaw):
+            self._yaw_mode = _YAW_ABS
+            self._yaw_sp = yaw
+            self._yaw_rate = rate if _finite(rate) else 0.0
+        elif _finite(rate):
+            if self._yaw_mode != _YAW_RATE:
+                self._yaw_sp = yaw_rad
+            self._yaw_mode = _YAW_RATE
+            self._yaw_rate = rate
+        elif self._yaw_mode != _YAW_HOLD:
+            self._yaw_mode = _YAW_HOLD
+            self._yaw_sp = yaw_rad
+            self._yaw_rate = 0.0
+
+    def hold_here(
+        self, position: tuple[float, float, float], velocity: tuple[float, float, float], yaw: float
+    ) -> None:
+        """Hold (brake to a stop point, then keep it), as ``TargetLocalNed(hold=True)``."""
+        self._latch_hold(position, velocity, yaw)
+
+    def _latch_hold(
+        self, position: tuple[float, float, float], velocity: tuple[float, float, float], yaw: float
+    ) -> None:
+        s = 0.5 / self._a_brake
+        for k in range(3):
+            v = velocity[k]
+            self._mode[k] = AxisMode.POSITION
+            self._p_sp[k] = position[k] + v * abs(v) * s
+            self._v_ff[k] = 0.0
+            self._a_ff[k] = 0.0
+            self._axis_latched[k] = False
+        self._yaw_mode = _YAW_HOLD
+        self._yaw_sp = yaw
+        self._yaw_rate = 0.0
+        self._holding = True
+
+    # -- the loops -----------------------------------------------------------------------
+    def update(
+        self,
+        position: tuple[float, float, float],
+        velocity: tuple[float, float, float],
+    ) -> tuple[float, float, float, float, float]:
+        """One outer-loop period: ``(Fx, Fy, Fz)`` thrust (N, NED), yaw sp, yaw-rate ff."""
+        dt = self._dt
+        mode = self._mode
+        if self._v_prev is None:
+            self._v_prev = velocity
+        vprev = self._v_prev
+        self._v_prev = velocity
+        # 1. velocity setpoint
+        vsp = [0.0, 0.0, 0.0]
+        for k in range(3):
+            if mode[k] == AxisMode.POSITION:
+                err = min(max(self._p_sp[k] - position[k], -_MAX_ERR_M), _MAX_ERR_M)
+                vsp[k] = self._kp_pos[k] * err + self._v_ff[k]
+            elif mode[k] == AxisMode.VELOCITY:
+                vsp[k] = self._v_ff[k]
+        vx_ctl = mode[0] != AxisMode.ACCEL
+        vy_ctl = mode[1] != AxisMode.ACCEL
+        vmax = self._vmax_xy
+        if vx_ctl and vy_ctl:
+            n = math.hypot(vsp[0], vsp[1])
+            if n > vmax:
+                vsp[0] *= vmax / n
+                vsp[1] *= vmax / n
+        else:
+            vsp[0] = min(max(vsp[0], -vmax), vmax)
+            vsp[1] = min(max(vsp[1], -vmax), vmax)
+        vsp[2] = min(max(vsp[2], -self._vmax_up), self._vmax_down)
+        # 2. velocity PID + feed-forward -> acceleration setpoint
+        acc = [0.0, 0.0, 0.0]
+        err_v = [0.0, 0.0, 0.0]
+        for k in range(3):
+            if mode[k] == AxisMode.ACCEL:
+                acc[k] = self._a_ff[k]
+            else:
+                e = vsp[k] - velocity[k]
+                err_v[k] = e
+                a_meas = (velocity[k] - vprev[k]) / dt
+                acc[k] = self._kp_vel[k] * e + self._i[k] - self._kd_vel[k] * a_meas + self._a_ff[k]
+        # 3. thrust vector with tilt and thrust limits (vertical first)
+        m = self._m
+        fx = m * acc[0]
+        fy = m * acc[1]
+        up = m * (self._g - acc[2])
+        t_max = self._t_max
+        up = max(up, self._t_min)
+        h = math.hypot(fx, fy)
+        marg = min(h, self._xy_margin * t_max)
+        up = min(up, math.sqrt(t_max * t_max - marg * marg))
+        h_max = min(up * self._tan_tilt, math.sqrt(max(t_max * t_max - up * up, 0.0)))
+        if h > h_max:
+            s = h_max / h
+            fx *= s
+            fy *= s
+        # 4. integrate with back-calculation anti-windup
+        achieved = (fx / m, fy / m, self._g - up / m)
+        for k in range(3):
+            if mode[k] == AxisMode.ACCEL:
+                continue
+            kp = self._kp_vel[k]
+            e = err_v[k]
+            if kp > 0.0:
+                e -= (acc[k] - achieved[k]) / kp
+            lim = self._i_lim[k]
+            self._i[k] = min(max(self._i[k] + self._ki_vel[k] * e * dt, -lim), lim)
+        if self._yaw_mode == _YAW_RATE:
+            self._yaw_sp = math.remainder(self._yaw_sp + self._yaw_rate * dt, math.tau)
+        self.velocity_setpoint = (vsp[0], vsp[1], vsp[2])
+        self.accel_setpoint = achieved
+        return (fx, fy, -up, self._yaw_sp, self._yaw_rate)
