@@ -51,6 +51,7 @@ import os
 import tempfile
 import threading
 import time
+import warnings
 import zipfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, NamedTuple
@@ -912,10 +913,22 @@ class SkfuzzyOracle:
 
     ``span`` is the compiled form's attained span (:attr:`CompiledFis.span`), so that both
     map centroids onto the physical ranges identically. Inputs get the same clip/NaN policy.
-    Slow (tens of ms per scalar call): tests and benchmarks only.
+
+    By default the rules of one output that share a consequent term are one skfuzzy
+    ``Rule`` whose antecedent ORs the cells' ``e & de``; OR is ``fmax`` like the
+    accumulation, so this is the same system as one rule per cell
+    (``rule_per_cell=True``), which skfuzzy needs seconds to assemble (its ``addrule`` is
+    quadratic) and computes about 4x slower. Tests and benchmarks only: tens of ms per
+    scalar call.
     """
 
-    def __init__(self, config: FuzzyConfig, span: Span) -> None:
+    def __init__(
+        self,
+        config: FuzzyConfig,
+        span: Sequence[tuple[float, float]],
+        *,
+        rule_per_cell: bool = False,
+    ) -> None:
         from skfuzzy import control as ctrl  # noqa: PLC0415 - heavy, and only the oracle needs it
         from skfuzzy import membership as mfs  # noqa: PLC0415
 
@@ -927,7 +940,7 @@ class SkfuzzyOracle:
             return mfs.gaussmf(x, term.params[0], term.params[1])
 
         self._config = config
-        self._span = span
+        self._span = _as_span(span)
         self._ranges = _as_span([o.range for o in config.outputs.as_tuple()])
         e_var, de_var = config.inputs.e, config.inputs.de
         ant_e = ctrl.Antecedent(e_var.sample_points(), "e")
@@ -936,31 +949,42 @@ class SkfuzzyOracle:
             x = var.sample_points()
             for t in var.terms:
                 ant[t.name] = sampled(t, x)
-        rules = []
+        rules: list[Any] = []
         for name, out in zip(OUTPUT_NAMES, config.outputs.as_tuple(), strict=True):
             con = ctrl.Consequent(out.sample_points(), name, defuzzify_method="centroid")
             x = out.sample_points()
-            used = {cell for row in out.rules for cell in row}
+            cells: dict[str, list[Any]] = {}
+            for i, row in enumerate(out.rules):
+                for j, cell in enumerate(row):
+                    both = ant_e[e_var.terms[i].name] & ant_de[de_var.terms[j].name]
+                    cells.setdefault(cell, []).append(both)
             for t in out.terms:
                 # A term no rule names is skipped by skfuzzy's scalar defuzzifier, and
                 # crashes its array path (0.5: ``None[idx]``): leaving it out is the same
                 # system.
-                if t.name in used:
+                if t.name in cells:
                     con[t.name] = sampled(t, x)
-            for i, row in enumerate(out.rules):
-                for j, cell in enumerate(row):
-                    rules.append(
-                        ctrl.Rule(
-                            ant_e[e_var.terms[i].name] & ant_de[de_var.terms[j].name],
-                            con[cell],
-                            label=f"{name}_{i}_{j}",
-                        )
+            for term_name, antecedents in cells.items():
+                if rule_per_cell:
+                    rules.extend(
+                        ctrl.Rule(a, con[term_name], label=f"{name}_{term_name}_{n}")
+                        for n, a in enumerate(antecedents)
                     )
+                else:
+                    either = antecedents[0]
+                    for a in antecedents[1:]:
+                        either = either | a
+                    rules.append(ctrl.Rule(either, con[term_name], label=f"{name}_{term_name}"))
         self._system = ctrl.ControlSystem(rules)
         self._simulation = ctrl.ControlSystemSimulation
         self._scalar = ctrl.ControlSystemSimulation(self._system, cache=False)
         lo, hi = de_var.universe
         self._nan = (e_var.universe[1], 0.0 if lo <= 0.0 <= hi else 0.5 * (lo + hi))
+
+    @property
+    def n_rules(self) -> int:
+        """How many skfuzzy ``Rule`` objects the system holds."""
+        return sum(1 for _ in self._system.rules)
 
     def _clean(self, e: float, de: float) -> tuple[float, float]:
         (e_lo, e_hi), (d_lo, d_hi) = self._config.inputs.e.universe, self._config.inputs.de.universe
@@ -972,7 +996,10 @@ class SkfuzzyOracle:
         sim = self._scalar
         sim.input["e"] = ce
         sim.input["de"] = cde
-        sim.compute()
+        with warnings.catch_warnings():
+            # skfuzzy 0.5 passes ``out`` positionally to np.maximum (NumPy 2 deprecation).
+            warnings.simplefilter("ignore", DeprecationWarning)
+            sim.compute()
         return (
             float(sim.output["k_a"]),
             float(sim.output["k_b"]),
@@ -995,7 +1022,9 @@ class SkfuzzyOracle:
         sim = self._simulation(self._system, cache=False)
         sim.input["e"] = np.array([c[0] for c in clean])
         sim.input["de"] = np.array([c[1] for c in clean])
-        sim.compute()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            sim.compute()
         return np.stack(
             [np.asarray(sim.output[n], dtype=np.float64).reshape(-1) for n in OUTPUT_NAMES],
             axis=1,
