@@ -16,13 +16,16 @@ input memberships by linear interpolation of the sampled membership functions, r
 = min (AND), implication = clip, aggregation = max, defuzzification = centroid.
 
 :class:`SkfuzzyOracle` builds that very system with ``skfuzzy.control`` and is the
-reference. :func:`compile_fis` evaluates the same inference exactly, vectorized in numpy,
-on a grid of ``grid.e_nodes`` x ``grid.de_nodes`` nodes. To match skfuzzy to rounding, the
-centroid reproduces what skfuzzy really does: before defuzzifying it inserts into the output
-universe the points where each term's sampled membership function crosses its clip level,
-then takes the exact centroid of the piecewise-linear aggregate over that refined universe
-(per segment: trapezoid area and moment). At run time :class:`CompiledFis` interpolates the
-tables bilinearly, in plain Python floats over flat lists (about 1-2 us per call).
+reference (one skfuzzy ``Rule`` per consequent term, ORing its cells: the same system as
+one rule per cell, and far cheaper to assemble; array inputs give one vectorized
+``compute`` that equals the scalar calls). :func:`compile_fis` evaluates the same inference
+exactly, vectorized in numpy, on a grid of ``grid.e_nodes`` x ``grid.de_nodes`` nodes. To
+match skfuzzy to rounding, the centroid reproduces what skfuzzy really does: before
+defuzzifying it inserts into the output universe the points where each term's sampled
+membership function crosses its clip level, then takes the exact centroid of the
+piecewise-linear aggregate over that refined universe (per segment: trapezoid area and
+moment). At run time :class:`CompiledFis` interpolates the tables bilinearly, in plain
+Python floats over flat lists (about 1.5 us per call).
 
 Span mapping: a Mamdani centroid never reaches the ends of its universe (about 0.06-0.94
 on [0, 1]), so the span actually attained over the grid, ``[c_min, c_max]``, is mapped
@@ -32,12 +35,13 @@ same span so that both are comparable. Inputs outside their universe are clipped
 a NaN ``de`` as the middle of its universe (0: neither converging nor diverging); +-inf
 clip like any other out-of-range value. Outputs are therefore always finite and in range.
 
-Cache: compiling takes a fraction of a second, so the tables are cached on disk in
-``$XDG_CACHE_HOME/fpid-apfm/`` (or ``~/.cache/fpid-apfm/``, or the ``cache_dir`` argument)
-under a key that hashes the canonical definition with :data:`COMPILER_VERSION`. A corrupt or
-unreadable file is recompiled and rewritten, never fatal; writes go to a temporary file
-that is renamed into place. An in-process memo makes one definition compile (or load) once
-per process. Compiling is the only I/O here; evaluation does none.
+Cache: compiling the default 201 x 201 grid takes about a second, so the tables are
+cached on disk in ``$XDG_CACHE_HOME/fpid-apfm/`` (or ``~/.cache/fpid-apfm/``, or the
+``cache_dir`` argument) under a key that hashes the canonical definition with
+:data:`COMPILER_VERSION`. A corrupt or unreadable file is recompiled and rewritten, never
+fatal; writes go to a temporary file that is renamed into place. An in-process memo makes
+one definition compile (or load) once per process. Compiling is the only I/O here;
+evaluation does none.
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ __all__ = [
     "compile_fis",
     "default_cache_dir",
     "load_fuzzy_config",
+    "max_error_fraction",
 ]
 
 _log = logging.getLogger(__name__)
