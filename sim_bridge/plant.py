@@ -7,6 +7,10 @@ physics by one control period under a wind model. Two plants implement it: the p
 with its PX4-style cascade (:mod:`sim_bridge.vehicle.quadrotor`).
 
 Pure and synchronous: no sockets, no clock. Time advances only through ``step``.
+
+The value types here are plain (not frozen) slotted dataclasses because they are built on
+every control tick and frozen ones cost three times as much to construct; treat them as
+immutable values all the same.
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ def _nan3() -> FloatArray:
 NAN3: FloatArray = _nan3()
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class TargetLocalNed:
     """A setpoint in the form SET_POSITION_TARGET_LOCAL_NED carries (frame LOCAL_NED).
 
@@ -46,7 +50,7 @@ class TargetLocalNed:
     hold: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class PlantState:
     """The vehicle's true state after a step (NED, SI)."""
 

@@ -34,7 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from companion.planner.types import FloatArray, ObstacleSet
+from companion.planner.types import SCALAR_MAX_OBSTACLES, FloatArray, ObstacleSet
 
 __all__ = [
     "SCALAR_MAX_OBSTACLES",
@@ -61,6 +61,9 @@ class RepulsionResult(NamedTuple):
     min_clearance_m: float  # surface-to-surface, negative in collision; inf without obstacles
     active: int  # obstacles inside their influence distance
     potential: float  # U_rep (eq 8, summed), for tests and diagnostics
+    near_nx: float = 0.0  # unit normal (obstacle -> vehicle) of the nearest obstacle
+    near_ny: float = 0.0
+    near_nz: float = 0.0
 
 
 def attractive_force(position: FloatArray, reference: FloatArray, k_a: float) -> FloatArray:
@@ -69,11 +72,6 @@ def attractive_force(position: FloatArray, reference: FloatArray, k_a: float) ->
 
 
 _EMPTY = RepulsionResult(0.0, 0.0, 0.0, math.inf, 0, 0.0)
-
-#: Below this many obstacles the scalar kernel is faster than numpy's per-call overhead
-#: (about 1 us per array operation); both kernels compute the same thing and are tested
-#: against each other.
-SCALAR_MAX_OBSTACLES = 24
 
 
 def repulsive_force(
@@ -103,8 +101,7 @@ def _repulsion_scalar(
     vx, vy, vz = velocity.tolist()
     centers = obstacles.center_ned_m.tolist()
     vels = obstacles.velocity_ned_mps.tolist()
-    radii = obstacles.radius_m.tolist()
-    hhs = obstacles.half_height_m.tolist()
+    radii, hhs = obstacles.shape_lists()
     nf = params.scale_factor
     d0_min = params.d0_min_m
     d_min = params.d_min_m
@@ -114,6 +111,7 @@ def _repulsion_scalar(
     pot = 0.0
     active = 0
     min_c = math.inf
+    mx = my = mz = 0.0
     for (cx, cy, cz), (ux, uy, uz), r, hh in zip(centers, vels, radii, hhs, strict=True):
         rx = px - cx
         ry = py - cy
@@ -130,7 +128,9 @@ def _repulsion_scalar(
         else:
             nx, ny, nz = rx / dist, ry / dist, rz / dist
         clearance = dist - r - rv
-        min_c = min(min_c, clearance)
+        if clearance < min_c:
+            min_c = clearance
+            mx, my, mz = nx, ny, nz
         d0 = max(r * nf, d0_min)
         closing = -((vx - ux) * nx + (vy - uy) * ny + (vz - uz) * nz)
         d_eff = clearance - horizon * closing if closing > 0.0 else clearance
@@ -144,7 +144,7 @@ def _repulsion_scalar(
             fz += mag * nz
             pot += excess * excess
             active += 1
-    return RepulsionResult(fx, fy, fz, min_c, active, 0.5 * k_b * pot)
+    return RepulsionResult(fx, fy, fz, min_c, active, 0.5 * k_b * pot, mx, my, mz)
 
 
 def _repulsion_numpy(
@@ -167,17 +167,19 @@ def _repulsion_numpy(
     else:
         normals = rel / dist[:, None]
     clearance = dist - obstacles.radius_m - params.vehicle_radius_m
-    min_c = float(clearance.min())
+    i_near = int(clearance.argmin())
+    min_c = float(clearance[i_near])
+    mx, my, mz = normals[i_near].tolist()
     d0 = np.maximum(obstacles.radius_m * params.scale_factor, params.d0_min_m)
     closing = np.einsum("ij,ij->i", obstacles.velocity_ned_mps - velocity, normals)
     np.maximum(closing, 0.0, out=closing)
     d_eff = np.maximum(clearance - params.closing_horizon_s * closing, params.d_min_m)
     inside = d_eff < d0
     if not inside.any():
-        return RepulsionResult(0.0, 0.0, 0.0, min_c, 0, 0.0)
+        return RepulsionResult(0.0, 0.0, 0.0, min_c, 0, 0.0, mx, my, mz)
     inv = 1.0 / d_eff[inside]
     excess = inv - 1.0 / d0[inside]
     mag = k_b * excess * inv * inv
     fx, fy, fz = (mag @ normals[inside]).tolist()
     potential = 0.5 * k_b * float(excess @ excess)
-    return RepulsionResult(fx, fy, fz, min_c, int(inside.sum()), potential)
+    return RepulsionResult(fx, fy, fz, min_c, int(inside.sum()), potential, mx, my, mz)

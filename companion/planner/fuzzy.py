@@ -723,7 +723,7 @@ class CompiledFis:
         """Gains in physical units at ``(e, de)``; any float in, finite in-range gains out."""
         lo = self._e_lo
         if e > lo:
-            if e > self._e_hi:  # noqa: PLR1730 - a compare is 3x cheaper than min()
+            if e > self._e_hi:
                 e = self._e_hi
         elif e <= lo:
             e = lo
@@ -731,7 +731,7 @@ class CompiledFis:
             e = self._e_nan
         lo_d = self._de_lo
         if de > lo_d:
-            if de > self._de_hi:  # noqa: PLR1730
+            if de > self._de_hi:
                 de = self._de_hi
         elif de <= lo_d:
             de = lo_d
@@ -739,12 +739,12 @@ class CompiledFis:
             de = self._de_nan
         u = (e - lo) * self._e_inv
         i = int(u)
-        if i > self._i_max:  # noqa: PLR1730
+        if i > self._i_max:
             i = self._i_max
         u -= i
         v = (de - lo_d) * self._de_inv
         j = int(v)
-        if j > self._j_max:  # noqa: PLR1730
+        if j > self._j_max:
             j = self._j_max
         v -= j
         t = self._phys

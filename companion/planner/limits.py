@@ -18,9 +18,11 @@ Velocity: ``|v_xy| <= v_h_max`` (scaled, direction kept), ``-v_up <= v_z <= v_do
 
 Geofence: a vertical cylinder (centre, radius) between two altitudes, with a margin. A
 setpoint never asks for more outward speed than the vehicle can brake to zero before the
-margin: ``v_out <= sqrt(2 a_brake dist)``; at or beyond the margin it asks for inward
-motion. ``a_brake`` is a fraction of the limited accelerations, so the braking is within
-limits too.
+margin: ``v_out <= sqrt(2 a_brake dist)``, and the point where straight-line braking from
+the commanded horizontal velocity would stop, ``p + v |v| / (2 a_brake)``, lies inside the
+margin too (a tangential velocity also leaves a circle); at or beyond the margin it asks
+for inward motion. ``a_brake`` is a fraction of the limited accelerations, so the braking
+is within limits too.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from companion.config import StrictModel
 
 __all__ = [
     "GRAVITY_MPS2",
+    "Fence",
     "FenceClip",
     "GeofenceConfig",
     "Limits",
@@ -218,6 +221,38 @@ class FenceClip(NamedTuple):
         return self.radial_normal is not None or self.top or self.bottom
 
 
+@dataclass(frozen=True, slots=True)
+class Fence:
+    """:class:`GeofenceConfig` with its braking constants computed once (hot-path form)."""
+
+    config: GeofenceConfig
+    cx: float
+    cy: float
+    radius_in: float  # radius - margin: braking ends here
+    alt_top: float  # max altitude - margin
+    alt_bottom: float  # min altitude + margin
+    a_brake_h: float
+    a_brake_top: float  # downward braking available below the ceiling
+    a_brake_bottom: float  # upward braking available above the floor
+    return_gain: float
+
+    @staticmethod
+    def of(cfg: GeofenceConfig, lim: Limits) -> Fence:
+        b = cfg.brake_fraction
+        return Fence(
+            cfg,
+            cfg.center_ne_m[0],
+            cfg.center_ne_m[1],
+            cfg.radius_m - cfg.margin_m,
+            cfg.max_altitude_m - cfg.margin_m,
+            cfg.min_altitude_m + cfg.margin_m,
+            b * lim.accel_lat,
+            b * lim.accel_down,
+            b * lim.accel_up,
+            cfg.return_speed_gain_per_s,
+        )
+
+
 def fence_limit_velocity(
     px: float,
     py: float,
@@ -225,40 +260,51 @@ def fence_limit_velocity(
     vx: float,
     vy: float,
     vz: float,
-    fence: GeofenceConfig,
-    lim: Limits,
+    fence: Fence,
 ) -> FenceClip:
     """Clip the outward components of a velocity setpoint at the fence."""
     normal: tuple[float, float] | None = None
     top = bottom = False
-    cx, cy = fence.center_ne_m
-    dx = px - cx
-    dy = py - cy
-    r = math.hypot(dx, dy)
-    gain = fence.return_speed_gain_per_s
-    a_brake_h = fence.brake_fraction * lim.accel_lat
+    dx = px - fence.cx
+    dy = py - fence.cy
+    r = math.sqrt(dx * dx + dy * dy)
+    gain = fence.return_gain
     if r > 1e-6:
         ux = dx / r
         uy = dy / r
-        allowed = _allowed_outward(fence.radius_m - fence.margin_m - r, a_brake_h, gain)
+        allowed = _allowed_outward(fence.radius_in - r, fence.a_brake_h, gain)
         v_out = vx * ux + vy * uy
         if v_out > allowed:
             corr = v_out - allowed
             vx -= corr * ux
             vy -= corr * uy
             normal = (ux, uy)
+        # braking in a straight line from here must stop inside the wall too (a tangential
+        # velocity also leaves a circle): the stop point p + v |v| / (2 a) within radius_in
+        sp2 = vx * vx + vy * vy
+        if sp2 > 1e-12 and r < fence.radius_in:
+            sp = math.sqrt(sp2)
+            reach = sp / (2.0 * fence.a_brake_h)  # stop point = p + reach * v
+            sx = dx + reach * vx
+            sy = dy + reach * vy
+            r_in = fence.radius_in
+            if sx * sx + sy * sy > r_in * r_in:
+                # the largest stopping distance k along u = v/|v| that stays inside
+                wx, wy = vx / sp, vy / sp
+                pu = dx * wx + dy * wy
+                k = -pu + math.sqrt(max(pu * pu - r * r + r_in * r_in, 0.0))
+                scale = math.sqrt(2.0 * fence.a_brake_h * k) / sp
+                vx *= scale
+                vy *= scale
+                normal = (ux, uy)
     alt = -pz
     # top: upward speed (-vz) limited by the distance to the ceiling, braking downward
-    a_brake_top = fence.brake_fraction * lim.accel_down
-    allowed_up = _allowed_outward(fence.max_altitude_m - fence.margin_m - alt, a_brake_top, gain)
+    allowed_up = _allowed_outward(fence.alt_top - alt, fence.a_brake_top, gain)
     if -vz > allowed_up:
         vz = -allowed_up
         top = True
     # bottom: downward speed limited by the distance to the floor, braking upward
-    a_brake_bot = fence.brake_fraction * lim.accel_up
-    allowed_down = _allowed_outward(
-        alt - fence.min_altitude_m - fence.margin_m, a_brake_bot, gain
-    )
+    allowed_down = _allowed_outward(alt - fence.alt_bottom, fence.a_brake_bottom, gain)
     if vz > allowed_down:
         vz = allowed_down
         bottom = True
@@ -272,29 +318,28 @@ def setpoint_violations(
     tol: float = 1e-6,
 ) -> list[str]:
     """Names of the limits a setpoint breaks (empty when it holds every one)."""
-    out: list[str] = []
     vx, vy, vz = velocity
     ax, ay, az = accel
-    vals = (vx, vy, vz, ax, ay, az)
-    if not all(math.isfinite(v) for v in vals):
+    if not (
+        math.isfinite(vx)
+        and math.isfinite(vy)
+        and math.isfinite(vz)
+        and math.isfinite(ax)
+        and math.isfinite(ay)
+        and math.isfinite(az)
+    ):
         return ["non_finite"]
-    g = GRAVITY_MPS2
-    cfg = lim.config
-    if math.hypot(vx, vy) > cfg.max_speed_horizontal_mps + tol:
-        out.append("speed_horizontal")
-    if -vz > cfg.max_speed_up_mps + tol:
-        out.append("speed_up")
-    if vz > cfg.max_speed_down_mps + tol:
-        out.append("speed_down")
-    a_lat = math.hypot(ax, ay)
-    if a_lat > cfg.max_accel_lateral_mps2 + tol:
-        out.append("accel_lateral")
-    if -az > cfg.effective_accel_up_mps2 + tol:
-        out.append("accel_up")
-    if az > cfg.max_accel_down_mps2 + tol:
-        out.append("accel_down")
-    if math.degrees(math.atan2(a_lat, g - az)) > cfg.max_tilt_deg + 1e-4:
-        out.append("tilt")
-    if math.hypot(a_lat, g - az) > cfg.max_specific_thrust_mps2 + tol:
-        out.append("thrust")
-    return out
+    vert = GRAVITY_MPS2 - az
+    a_lat = math.sqrt(ax * ax + ay * ay)
+    checks = (
+        ("speed_horizontal", math.sqrt(vx * vx + vy * vy) - lim.speed_h),
+        ("speed_up", -vz - lim.speed_up),
+        ("speed_down", vz - lim.speed_down),
+        ("accel_lateral", a_lat - lim.accel_lat),
+        ("accel_up", -az - lim.accel_up),
+        ("accel_down", az - lim.accel_down),
+        # tilt: atan(a_lat / vert) <= tilt_max, written without the atan (vert > 0 here)
+        ("tilt", a_lat - vert * lim.tan_tilt if vert > 0 else math.inf),
+        ("thrust", math.sqrt(a_lat * a_lat + vert * vert) - lim.f_max),
+    )
+    return [name for name, excess in checks if excess > tol]

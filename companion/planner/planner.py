@@ -16,9 +16,15 @@ into one velocity + acceleration setpoint. Inside, in order:
 4. **Forces.** ``F = F_att(k_a) + F_rep(k_b)`` (eq 7-9, :mod:`companion.planner.field`).
    The FPID planner uses obstacle velocities (closing speed); the classic one does not.
 5. **Local minima.** When the vehicle is stalled (slow, far from the reference, inside a
-   repulsive field) for ``stall_time_s``, an escape episode adds a tangential (vortex)
-   force around the repulsion, keeping one sense of rotation, until the straight line to
-   the reference is clear; after ``max_episode_s`` the sense flips. FPID only.
+   repulsive field) for ``stall_time_s``, an escape episode starts: the attraction is
+   replaced, in the horizontal plane, by boundary following, a velocity of
+   ``follow_speed_mps`` along the tangent of the obstacles (the repulsion's direction, or
+   the nearest obstacle's normal, turned 90 degrees about the vertical, in one sense of
+   rotation per episode: a vortex field) plus a stand-off correction toward
+   ``follow_clearance_m``; the repulsion stays. The episode ends once the straight line to
+   the reference is clear of obstacles; after ``max_episode_s`` the sense flips. Keeping
+   one sense around every obstacle takes the vehicle out of concave traps (a U) the way a
+   bug algorithm does. FPID only.
 6. **Control law (damping zeta).** A unit mass in the field, damped relative to the
    reference velocity::
 
@@ -44,14 +50,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 from pydantic import Field, model_validator
 
 from companion.config import StrictModel, config_dir
-from companion.planner.field import RepulsionParams, repulsive_force
+from companion.planner.field import RepulsionParams, RepulsionResult, repulsive_force
 from companion.planner.limits import (
+    Fence,
     FenceClip,
     GeofenceConfig,
     Limits,
@@ -113,9 +120,12 @@ class EscapeConfig(StrictModel):
     stall_speed_mps: float = Field(0.4, gt=0, description="below this speed counts as stalled")
     stall_time_s: float = Field(2.0, gt=0, description="stalled this long starts an escape")
     min_error_m: float = Field(1.5, gt=0, description="only a stall this far from q_d counts")
-    vortex_gain: float = Field(
-        1.2, gt=0, description="tangential force per unit of attractive force"
+    follow_speed_mps: float = Field(1.5, gt=0, description="speed along the obstacle, m/s")
+    follow_clearance_m: float = Field(1.5, gt=0, description="stand-off while following, m")
+    follow_gain_per_s: float = Field(
+        0.8, gt=0, description="stand-off correction: speed per metre of error, 1/s"
     )
+    velocity_gain_per_s: float = Field(1.5, gt=0, description="escape velocity loop, 1/s")
     max_episode_s: float = Field(40.0, gt=0, description="then the rotation sense flips, s")
     min_episode_s: float = Field(1.0, ge=0, description="an episode lasts at least this, s")
     clear_margin_m: float = Field(0.5, ge=0, description="line of sight clear by this, m")
@@ -149,11 +159,10 @@ class PlannerConfig(StrictModel):
         return (base or config_dir()) / p
 
 
-class GainSchedule:
-    """Anything that maps normalised (e, de) to (k_a, k_b, zeta)."""
+class GainSchedule(Protocol):
+    """What the FPID planner needs of a fuzzy system: normalised (e, de) -> gains."""
 
-    def evaluate(self, e: float, de: float) -> tuple[float, float, float]:
-        raise NotImplementedError
+    def evaluate(self, e: float, de: float) -> tuple[float, float, float]: ...
 
 
 @dataclass(slots=True)
@@ -178,17 +187,6 @@ class PlannerDiagnostics:
     mode: SetpointMode = SetpointMode.TRACK
 
 
-class _Schedule:
-    """Adapter from a fuzzy system's ``evaluate`` (NamedTuple) to a plain triple."""
-
-    def __init__(self, fis: object) -> None:
-        self._eval = fis.evaluate  # type: ignore[attr-defined]
-
-    def __call__(self, e: float, de: float) -> tuple[float, float, float]:
-        g = self._eval(e, de)
-        return float(g[0]), float(g[1]), float(g[2])
-
-
 @dataclass(slots=True)
 class _Escape:
     active: bool = False
@@ -202,6 +200,7 @@ class _Escape:
 class _State:
     t_prev: float | None = None
     tau: float = 0.0
+    ref: tuple[float, float, float] | None = None  # reference point of the last tick
     v_ref: tuple[float, float, float] | None = None
     escape: _Escape = field(default_factory=_Escape)
 
@@ -219,17 +218,18 @@ class Planner:
         limits: LimitsConfig,
         fence: GeofenceConfig,
         path: NominalPath,
-        fis: object | None = None,
+        fis: GainSchedule | None = None,
     ) -> None:
         self.config = config
         self.limits = limits
         self._lim = Limits.of(limits)
+        self._fence = Fence.of(fence, self._lim)
         self.fence = fence
         self.path = path
         fpid = config.kind == "fpid"
         if fpid and fis is None:
             raise ValueError("the fpid planner needs a compiled fuzzy system (fis)")
-        self._schedule = _Schedule(fis) if fpid and fis is not None else None
+        self._schedule = fis.evaluate if fpid and fis is not None else None
         rep = config.repulsion
         self._rep = RepulsionParams(
             scale_factor=rep.scale_factor,
@@ -278,17 +278,18 @@ class Planner:
         """One control tick. Always returns a finite setpoint inside every limit."""
         p = state.position_ned_m
         v = state.velocity_ned_mps
-        px, py, pz = float(p[0]), float(p[1]), float(p[2])
-        vx, vy, vz = float(v[0]), float(v[1]), float(v[2])
+        px, py, pz = p.tolist()
+        vx, vy, vz = v.tolist()
         t = state.t_s
+        isfinite = math.isfinite
         if not (
-            math.isfinite(t)
-            and math.isfinite(px)
-            and math.isfinite(py)
-            and math.isfinite(pz)
-            and math.isfinite(vx)
-            and math.isfinite(vy)
-            and math.isfinite(vz)
+            isfinite(t)
+            and isfinite(px)
+            and isfinite(py)
+            and isfinite(pz)
+            and isfinite(vx)
+            and isfinite(vy)
+            and isfinite(vz)
         ):
             return self.brake(t if math.isfinite(t) else 0.0)
         s = self._s
@@ -302,13 +303,16 @@ class Planner:
             dt = min(dt, 0.5)
         s.t_prev = t
 
-        # 1. reference governor
+        # 1. reference governor (on the distance to the last tick's reference point)
         ref = cfg.reference
-        (qx, qy, qz), _, _ = self.path.sample(s.tau)
+        if s.ref is None:
+            s.ref = self.path.sample(s.tau)[0]
+        qx, qy, qz = s.ref
         rho = math.sqrt((px - qx) ** 2 + (py - qy) ** 2 + (pz - qz) ** 2)
         rate = min(max((ref.max_lead_m - rho) / (ref.max_lead_m - ref.lead_m), 0.0), 1.0)
         s.tau = min(s.tau + rate * dt, self.path.duration_s)
         (qx, qy, qz), (wx, wy, wz), (bx, by, bz) = self.path.sample(s.tau)
+        s.ref = (qx, qy, qz)
         wx *= rate
         wy *= rate
         wz *= rate
@@ -338,19 +342,30 @@ class Planner:
         fx, fy, fz = fax + frx, fay + fry, faz + frz
 
         # 5. local minima
-        if self._escape_on:
-            tx, ty = self._escape_force(
-                dt, e, math.hypot(vx, vy), rep.active, frx, fry, fax, fay, p, (qx, qy, qz),
-                obstacles,
-            )
-            fx += tx
-            fy += ty
+        escaping = self._escape_on and self._escape_update(
+            dt,
+            e,
+            math.hypot(vx, vy),
+            rep.active,
+            frx,
+            fry,
+            fax,
+            fay,
+            p,
+            (qx, qy, qz),
+            obstacles,
+        )
 
         # 6. control law
         c = 2.0 * zeta * math.sqrt(k_a)
-        ax = bx + fx + c * (wx - vx)
-        ay = by + fy + c * (wy - vy)
         az = bz + fz + c * (wz - vz)
+        if escaping:
+            ax, ay = self._follow_accel(vx, vy, rep)
+            ax += frx
+            ay += fry
+        else:
+            ax = bx + fx + c * (wx - vx)
+            ay = by + fy + c * (wy - vy)
 
         # 7. limits
         lim = self._lim
@@ -365,11 +380,18 @@ class Planner:
         if off > cfg.leash_mps:
             k = cfg.leash_mps / off
             cx, cy, cz = vx + ox * k, vy + oy * k, vz + oz * k
-        clip = fence_limit_velocity(px, py, pz, cx, cy, cz, self.fence, lim)
+        clip = fence_limit_velocity(px, py, pz, cx, cy, cz, self._fence)
         sx, sy, sz = limit_velocity(clip.vx, clip.vy, clip.vz, lim)
         ax, ay, az = _drop_pushing(ax, ay, az, clip, sx, sy, sz)
         ax, ay, az = limit_accel(ax, ay, az, lim)
-        if not all(math.isfinite(x) for x in (sx, sy, sz, ax, ay, az)):
+        if not (
+            isfinite(sx)
+            and isfinite(sy)
+            and isfinite(sz)
+            and isfinite(ax)
+            and isfinite(ay)
+            and isfinite(az)
+        ):
             return self.brake(t)
         s.v_ref = (sx, sy, sz)
 
@@ -397,7 +419,7 @@ class Planner:
         )
 
     # ----------------------------------------------------------------- escape
-    def _escape_force(
+    def _escape_update(
         self,
         dt: float,
         e: float,
@@ -410,53 +432,82 @@ class Planner:
         p: FloatArray,
         q: tuple[float, float, float],
         obstacles: ObstacleSet,
-    ) -> tuple[float, float]:
+    ) -> bool:
+        """Advance the stall detector and the escape episode; True while escaping."""
         cfg = self.config.escape
         es = self._s.escape
         if not es.active:
             stalled = e > cfg.min_error_m and speed_h < cfg.stall_speed_mps and active > 0
             es.stall_s = es.stall_s + dt if stalled else 0.0
             if es.stall_s < cfg.stall_time_s:
-                return 0.0, 0.0
+                return False
             es.active = True
             es.episode_s = 0.0
             es.episodes += 1
             # circulate toward the side the reference lies on; a tie keeps the last sense
             cross = frx * fay - fry * fax
-            if abs(cross) > 1e-9:
-                es.sense = 1.0 if cross > 0 else -1.0
+            if abs(cross) > 1e-6 * (1.0 + math.hypot(frx, fry) * math.hypot(fax, fay)):
+                es.sense = -1.0 if cross > 0 else 1.0
         es.episode_s += dt
         if es.episode_s >= cfg.min_episode_s and self._line_of_sight_clear(p, q, obstacles):
             es.active = False
             es.stall_s = 0.0
-            return 0.0, 0.0
+            return False
         if es.episode_s >= cfg.max_episode_s:
             es.sense = -es.sense
             es.episode_s = 0.0
-        n = math.hypot(frx, fry)
-        if n < 1e-9:
-            return 0.0, 0.0
-        mag = cfg.vortex_gain * max(math.hypot(fax, fay), n)
-        # z x n_rep (NED, z down): rotates the repulsion's direction by 90 deg
-        tx = -fry / n * es.sense
-        ty = frx / n * es.sense
-        return tx * mag, ty * mag
+        return True
+
+    def _follow_accel(self, vx: float, vy: float, rep: RepulsionResult) -> tuple[float, float]:
+        """Boundary following: along the obstacles' tangent at a stand-off distance."""
+        cfg = self.config.escape
+        n = math.hypot(rep.fx, rep.fy)
+        if n > 1e-9:
+            nx, ny = rep.fx / n, rep.fy / n
+        else:
+            nh = math.hypot(rep.near_nx, rep.near_ny)
+            if nh < 1e-9:
+                return 0.0, 0.0
+            nx, ny = rep.near_nx / nh, rep.near_ny / nh
+        sense = self._s.escape.sense
+        # z x n (NED, z down) turns n by +90 deg seen from above
+        tx, ty = -ny * sense, nx * sense
+        radial = cfg.follow_gain_per_s * (cfg.follow_clearance_m - rep.min_clearance_m)
+        radial = max(-cfg.follow_speed_mps, min(cfg.follow_speed_mps, radial))
+        ux = cfg.follow_speed_mps * tx + radial * nx
+        uy = cfg.follow_speed_mps * ty + radial * ny
+        k = cfg.velocity_gain_per_s
+        return k * (ux - vx), k * (uy - vy)
 
     def _line_of_sight_clear(
         self, p: FloatArray, q: tuple[float, float, float], obstacles: ObstacleSet
     ) -> bool:
+        """Is the straight segment from ``p`` to ``q`` clear of every obstacle by a margin?
+
+        Obstacles whose bounding sphere cannot reach the segment are dropped first (one
+        vectorised pass), then the rest are checked at points 0.25 m apart along it.
+        """
         if obstacles.count == 0:
             return True
         qa = np.asarray(q)
-        length = float(np.linalg.norm(qa - p))
-        n = max(2, min(64, int(length / 0.5) + 2))
-        f = np.linspace(0.0, 1.0, n)[:, None]
-        pts = p + f * (qa - p)  # (n, 3)
-        rel = pts[:, None, :] - obstacles.center_ned_m[None, :, :]  # (n, N, 3)
-        hh = obstacles.half_height_m[None, :]
-        rel[..., 2] -= np.clip(rel[..., 2], -hh, hh)
-        dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - obstacles.radius_m[None, :]
+        seg = qa - p
+        length = float(np.linalg.norm(seg))
         margin = self.config.vehicle_radius_m + self.config.escape.clear_margin_m
+        mid = p + 0.5 * seg
+        reach = obstacles.radius_m + obstacles.half_height_m + margin + 0.5 * length
+        d_mid = np.linalg.norm(obstacles.center_ned_m - mid, axis=1)
+        near = d_mid < reach
+        if not near.any():
+            return True
+        centers = obstacles.center_ned_m[near]
+        radii = obstacles.radius_m[near]
+        hh = obstacles.half_height_m[near][None, :]
+        n = max(2, min(200, int(length / 0.25) + 2))
+        f = np.linspace(0.0, 1.0, n)[:, None]
+        pts = p + f * seg  # (n, 3)
+        rel = pts[:, None, :] - centers[None, :, :]  # (n, M, 3)
+        rel[..., 2] -= np.clip(rel[..., 2], -hh, hh)
+        dist = np.sqrt(np.einsum("ijk,ijk->ij", rel, rel)) - radii[None, :]
         return bool(dist.min() > margin)
 
 

@@ -8,12 +8,14 @@ that the potential field is evaluated for all obstacles at once.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
+    "SCALAR_MAX_OBSTACLES",
     "FloatArray",
     "ObstacleSet",
     "Setpoint",
@@ -24,13 +26,17 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
+#: Below this many obstacles plain-float loops beat numpy's per-call overhead (about 1 us
+#: per array operation); the kernels that switch on it are tested against each other.
+SCALAR_MAX_OBSTACLES = 24
+
 
 def vec3(x: float, y: float, z: float) -> FloatArray:
     """A float64 3-vector."""
     return np.array((x, y, z), dtype=np.float64)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class VehicleState:
     """What the planner knows of the vehicle at time ``t_s`` (the vehicle's own clock)."""
 
@@ -48,7 +54,7 @@ class SetpointMode(enum.Enum):
     BRAKE_HOLD = "brake_hold"  # inputs stale or planning failed: brake to zero and hold
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Setpoint:
     """A velocity + acceleration setpoint in LOCAL_NED, as SET_POSITION_TARGET_LOCAL_NED."""
 
@@ -75,7 +81,7 @@ class ObstacleSet:
     velocity_ned_mps: FloatArray  # (N, 3)
     radius_m: FloatArray  # (N,)
     half_height_m: FloatArray  # (N,)
-    _empty: bool = field(default=False, repr=False)
+    _cache: dict[str, list[float]] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         n = len(self.ids)
@@ -91,6 +97,19 @@ class ObstacleSet:
     @property
     def count(self) -> int:
         return len(self.ids)
+
+    def shape_lists(self) -> tuple[list[float], list[float]]:
+        """Radii and half heights as Python lists, computed once per set.
+
+        A set's shapes never change (a world moves its obstacles by updating the centre and
+        velocity arrays in place), so the hot loops read these instead of converting the
+        arrays every tick.
+        """
+        c = self._cache
+        if not c:
+            c["r"] = self.radius_m.tolist()
+            c["hh"] = self.half_height_m.tolist()
+        return c["r"], c["hh"]
 
     @staticmethod
     def empty() -> ObstacleSet:
@@ -115,6 +134,24 @@ class ObstacleSet:
         r = np.asarray(radii, dtype=np.float64).reshape(n)
         h = np.zeros(n) if half_heights is None else np.asarray(half_heights, np.float64).reshape(n)
         return ObstacleSet(tuple(ids), c, v, r, h)
+
+    def surface_distances(self, x: float, y: float, z: float) -> list[float]:
+        """Distance from a point to each obstacle's surface, as a list (negative inside).
+
+        Scalar arithmetic below :data:`SCALAR_MAX_OBSTACLES` obstacles, numpy above.
+        """
+        if self.count > SCALAR_MAX_OBSTACLES:
+            d: list[float] = self.surface_distance_m(np.array((x, y, z))).tolist()
+            return d
+        out: list[float] = []
+        radii, hhs = self.shape_lists()
+        for (cx, cy, cz), r, hh in zip(self.center_ned_m.tolist(), radii, hhs, strict=True):
+            rz = z - cz
+            rz = rz - hh if rz > hh else (rz + hh if rz < -hh else 0.0)
+            rx = x - cx
+            ry = y - cy
+            out.append(math.sqrt(rx * rx + ry * ry + rz * rz) - r)
+        return out
 
     def surface_distance_m(self, point_ned_m: FloatArray) -> FloatArray:
         """Distance from ``point`` to each obstacle's surface (negative inside)."""

@@ -22,8 +22,6 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numpy as np
-
 from companion.planner.limits import GeofenceConfig, Limits, LimitsConfig, setpoint_violations
 from companion.planner.types import FloatArray, ObstacleSet, Setpoint
 
@@ -42,7 +40,7 @@ class FlightMetrics:
         self._lim = Limits.of(limits)
         self._fence = fence
         self._r = vehicle_radius_m
-        self._min_by = np.full(len(obstacle_ids), np.inf)
+        self._min_by = [math.inf] * len(obstacle_ids)
         self.ticks = 0
         self.collisions = 0
         self.path_length_m = 0.0
@@ -55,8 +53,8 @@ class FlightMetrics:
         self.setpoint_violations = 0
         self.violation_kinds: dict[str, int] = {}
         self.geofence_violations = 0
-        self._last_p: list[float] | None = None
-        self._last_a: FloatArray | None = None
+        self._last_p: tuple[float, float, float] | None = None
+        self._last_a: tuple[float, float, float] | None = None
         self._last_t = 0.0
         self.brake_ticks = 0
         self.escape_ticks = 0
@@ -75,45 +73,61 @@ class FlightMetrics:
         """Add one control tick; returns the tick's minimum clearance (inf: no obstacles)."""
         self.ticks += 1
         min_c = math.inf
+        px, py, pz = position.tolist()
         if obstacles.count:
-            clear = obstacles.surface_distance_m(position) - self._r
-            np.minimum(self._min_by, clear, out=self._min_by)
-            min_c = float(clear.min())
+            r = self._r
+            mb = self._min_by
+            for i, d in enumerate(obstacles.surface_distances(px, py, pz)):
+                c = d - r
+                if c < mb[i]:
+                    mb[i] = c
+                if c < min_c:
+                    min_c = c
             if min_c < 0.0:
                 self.collisions += 1
-        pl = position.tolist()
-        if self._last_p is not None:
-            self.path_length_m += math.dist(pl, self._last_p)
-        self._last_p = pl
-        if self._last_a is not None:
+        lp = self._last_p
+        if lp is not None:
+            self.path_length_m += math.sqrt(
+                (px - lp[0]) ** 2 + (py - lp[1]) ** 2 + (pz - lp[2]) ** 2
+            )
+        self._last_p = (px, py, pz)
+        ax, ay, az = accel.tolist()
+        la = self._last_a
+        if la is not None:
             dt = t_s - self._last_t
             if dt > 0:
-                j = (accel - self._last_a) / dt
-                self._jerk_sq += float(j @ j)
+                self._jerk_sq += ((ax - la[0]) ** 2 + (ay - la[1]) ** 2 + (az - la[2]) ** 2) / (
+                    dt * dt
+                )
                 self._jerk_n += 1
-        self._last_a = accel.copy()
+        self._last_a = (ax, ay, az)
         self._last_t = t_s
         self._track_sq += tracking_error_m * tracking_error_m
-        a_lat = math.hypot(float(accel[0]), float(accel[1]))
-        self.max_lateral_accel_mps2 = max(self.max_lateral_accel_mps2, a_lat)
-        self.max_tilt_deg = max(self.max_tilt_deg, math.degrees(tilt_rad))
+        a_lat = math.sqrt(ax * ax + ay * ay)
+        if a_lat > self.max_lateral_accel_mps2:
+            self.max_lateral_accel_mps2 = a_lat
+        tilt = math.degrees(tilt_rad)
+        if tilt > self.max_tilt_deg:
+            self.max_tilt_deg = tilt
         vx, vy, vz = velocity.tolist()
-        self.max_speed_mps = max(self.max_speed_mps, math.sqrt(vx * vx + vy * vy + vz * vz))
-        v = setpoint.velocity_ned_mps.tolist()
-        a = setpoint.accel_ned_mps2.tolist()
-        bad = setpoint_violations((v[0], v[1], v[2]), (a[0], a[1], a[2]), self._lim)
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed > self.max_speed_mps:
+            self.max_speed_mps = speed
+        sv = setpoint.velocity_ned_mps.tolist()
+        sa = setpoint.accel_ned_mps2.tolist()
+        bad = setpoint_violations((sv[0], sv[1], sv[2]), (sa[0], sa[1], sa[2]), self._lim)
         if bad:
             self.setpoint_violations += 1
             for b in bad:
                 self.violation_kinds[b] = self.violation_kinds.get(b, 0) + 1
-        if not self._fence.contains(pl[0], pl[1], pl[2]):
+        if not self._fence.contains(px, py, pz):
             self.geofence_violations += 1
         return min_c
 
     def summary(self) -> dict[str, Any]:
         n = max(self.ticks, 1)
         by = {
-            i: (round(float(c), 4) if math.isfinite(c) else None)
+            i: (round(c, 4) if math.isfinite(c) else None)
             for i, c in zip(self._ids, self._min_by, strict=True)
         }
         finite = [c for c in self._min_by if math.isfinite(c)]

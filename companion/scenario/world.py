@@ -34,7 +34,11 @@ class World:
         self._vel = np.zeros((n, 3))
         self._radius = np.array([o.radius_m for o in self._cfg], dtype=np.float64)
         self._hh = np.array([o.half_height_m for o in self._cfg], dtype=np.float64)
-        self._moving = [i for i, o in enumerate(self._cfg) if o.motion is not None]
+        self._radius_l = self._radius.tolist()
+        self._hh_l = self._hh.tolist()
+        # closed-form movers: (index, kind, constants), evaluated with plain floats
+        self._circles: list[tuple[int, float, float, float, float, float]] = []
+        self._lines: list[tuple[int, float, float, float, float, float, float]] = []
         self._bouncing = [
             i for i, o in enumerate(self._cfg) if isinstance(o.motion, BouncingMotion)
         ]
@@ -42,7 +46,17 @@ class World:
             m = o.motion
             if isinstance(m, LinearMotion | BouncingMotion):
                 self._vel[i] = m.velocity_ned_mps
-        self._p0 = self._pos.copy()
+        for i, o in enumerate(self._cfg):
+            m = o.motion
+            if isinstance(m, CircularMotion):
+                w = m.speed_mps / m.radius_m * (1.0 if m.clockwise else -1.0)
+                th0 = math.radians(m.start_angle_deg)
+                self._circles.append((i, m.center_ne_m[0], m.center_ne_m[1], m.radius_m, w, th0))
+                self._pos[i, 2] = o.center_ned_m[2]
+            elif isinstance(m, LinearMotion):
+                x0, y0, z0 = o.center_ned_m
+                vx, vy, vz = m.velocity_ned_mps
+                self._lines.append((i, x0, y0, z0, vx, vy, vz))
         self._eval_closed_form(0.0)
         self._snapshot = ObstacleSet(
             tuple(o.id for o in self._cfg), self._pos, self._vel, self._radius, self._hh
@@ -63,7 +77,10 @@ class World:
     def copy_snapshot(self) -> ObstacleSet:
         s = self._snapshot
         return ObstacleSet(
-            s.ids, s.center_ned_m.copy(), s.velocity_ned_mps.copy(), s.radius_m.copy(),
+            s.ids,
+            s.center_ned_m.copy(),
+            s.velocity_ned_mps.copy(),
+            s.radius_m.copy(),
             s.half_height_m.copy(),
         )
 
@@ -76,53 +93,51 @@ class World:
                 self._bounce_step(h)
                 self._t += h
         self._t = t_s
-        if self._moving:
+        if self._circles or self._lines:
             self._eval_closed_form(t_s)
 
     def _eval_closed_form(self, t: float) -> None:
-        for i in self._moving:
-            m = self._cfg[i].motion
-            if isinstance(m, LinearMotion):
-                v = m.velocity_ned_mps
-                self._pos[i, 0] = self._p0[i, 0] + v[0] * t
-                self._pos[i, 1] = self._p0[i, 1] + v[1] * t
-                self._pos[i, 2] = self._p0[i, 2] + v[2] * t
-            elif isinstance(m, CircularMotion):
-                w = m.speed_mps / m.radius_m * (1.0 if m.clockwise else -1.0)
-                th = math.radians(m.start_angle_deg) + w * t
-                c, s = math.cos(th), math.sin(th)
-                self._pos[i, 0] = m.center_ne_m[0] + m.radius_m * c
-                self._pos[i, 1] = m.center_ne_m[1] + m.radius_m * s
-                self._pos[i, 2] = self._p0[i, 2]
-                self._vel[i, 0] = -m.radius_m * w * s
-                self._vel[i, 1] = m.radius_m * w * c
-                self._vel[i, 2] = 0.0
+        pos, vel = self._pos, self._vel
+        for i, x0, y0, z0, vx, vy, vz in self._lines:
+            pos[i] = (x0 + vx * t, y0 + vy * t, z0 + vz * t)
+        for i, cn, ce, r, w, th0 in self._circles:
+            th = th0 + w * t
+            c, s = math.cos(th), math.sin(th)
+            pos[i, 0] = cn + r * c
+            pos[i, 1] = ce + r * s
+            vel[i] = (-r * w * s, r * w * c, 0.0)
 
     def _bounce_step(self, h: float) -> None:
         ws = self._ws
         cn, ce = ws.center_ne_m
+        pos, vel = self._pos, self._vel
         for i in self._bouncing:
-            p = self._pos[i]
-            v = self._vel[i]
-            p += v * h
-            r = self._radius[i]
-            hh = self._hh[i]
-            dn, de = p[0] - cn, p[1] - ce
-            rad = math.hypot(dn, de)
+            px, py, pz = pos[i].tolist()
+            vx, vy, vz = vel[i].tolist()
+            px += vx * h
+            py += vy * h
+            pz += vz * h
+            r = self._radius_l[i]
+            hh = self._hh_l[i]
+            dn, de = px - cn, py - ce
+            rad = math.sqrt(dn * dn + de * de)
             lim = ws.radius_m - r
             if rad > lim and rad > 1e-9:
                 un, ue = dn / rad, de / rad
-                vn = v[0] * un + v[1] * ue
+                vn = vx * un + vy * ue
                 if vn > 0.0:
-                    v[0] -= 2.0 * vn * un
-                    v[1] -= 2.0 * vn * ue
-                p[0] = cn + un * (2.0 * lim - rad) if rad < 2 * lim else cn
-                p[1] = ce + ue * (2.0 * lim - rad) if rad < 2 * lim else ce
+                    vx -= 2.0 * vn * un
+                    vy -= 2.0 * vn * ue
+                back = 2.0 * lim - rad if rad < 2.0 * lim else 0.0
+                px = cn + un * back
+                py = ce + ue * back
             top = -(ws.max_altitude_m - r - hh)  # z of the highest allowed centre
             bot = -(ws.min_altitude_m + r + hh)
-            if p[2] < top:
-                p[2] = 2.0 * top - p[2]
-                v[2] = abs(v[2])
-            elif p[2] > bot:
-                p[2] = 2.0 * bot - p[2]
-                v[2] = -abs(v[2])
+            if pz < top:
+                pz = 2.0 * top - pz
+                vz = abs(vz)
+            elif pz > bot:
+                pz = 2.0 * bot - pz
+                vz = -abs(vz)
+            pos[i] = (px, py, pz)
+            vel[i] = (vx, vy, vz)

@@ -24,7 +24,7 @@ from companion.planner.types import VehicleState
 from companion.scenario.metrics import FlightMetrics
 from companion.scenario.models import Scenario
 from companion.scenario.world import World
-from sim_bridge.plant import Plant, TargetLocalNed
+from sim_bridge.plant import NAN3, Plant, TargetLocalNed
 from sim_bridge.vehicle.pointmass import PointMassPlant
 from sim_bridge.wind import build_wind
 
@@ -107,7 +107,7 @@ def run_scenario(
     tr = Trace() if trace else None
     dt = 1.0 / scenario.planner.rate_hz
     n_ticks = math.ceil(scenario.duration_s * scenario.planner.rate_hz - 1e-9)
-    end = np.array(pl.path.end_point)
+    end = pl.path.end_point
     tol = scenario.goal_tolerance_m
     completed = False
     t = 0.0
@@ -121,7 +121,13 @@ def run_scenario(
         sp = pl.step(vs, obs)
         d = pl.diagnostics
         min_c = metrics.record(
-            t, st.position_ned_m, st.velocity_ned_mps, st.accel_ned_mps2, st.tilt_rad, obs, sp,
+            t,
+            st.position_ned_m,
+            st.velocity_ned_mps,
+            st.accel_ned_mps2,
+            st.tilt_rad,
+            obs,
+            sp,
             d.e_m,
         )
         if d.escape_active:
@@ -141,14 +147,14 @@ def run_scenario(
             tr.wind.append((float(w[0]), float(w[1]), float(w[2])))
             tr.clearance.append(min_c)
             tr.escape.append(d.escape_active)
-        if pl.path_done and float(np.linalg.norm(st.position_ned_m - end)) <= tol:
+        if pl.path_done and math.dist(st.position_ned_m.tolist(), end) <= tol:
             completed = True
             if stop_on_completion:
                 break
         if k == n_ticks:
             break
         st = vehicle.step(
-            TargetLocalNed(velocity_mps=sp.velocity_ned_mps, accel_mps2=sp.accel_ned_mps2),
+            TargetLocalNed(NAN3, sp.velocity_ned_mps, sp.accel_ned_mps2),
             dt,
             wind,
         )

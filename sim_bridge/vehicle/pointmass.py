@@ -66,6 +66,17 @@ class PointMassPlant:
         self._f_max = config.max_thrust_to_weight * G
         self._tan_tilt = math.tan(math.radians(config.max_tilt_deg))
         self._wind = [0.0, 0.0, 0.0]
+        self._dt_cache = math.nan
+        self._sub = (1, 0.0, 0.0)
+        self._gains = (
+            config.vel_p_h_per_s,
+            config.vel_p_v_per_s,
+            config.vel_i_h_per_s2,
+            config.vel_i_v_per_s2,
+            config.pos_p_per_s,
+            config.drag_linear_per_s,
+            config.drag_quadratic_per_m,
+        )
         self._state = self._make_state()
 
     @property
@@ -100,36 +111,41 @@ class PointMassPlant:
             raise ValueError(f"dt_s must be > 0, got {dt_s}")
         c = self.cfg
         p, v, f, integ = self._p, self._v, self._f, self._i
-        v0 = list(v)
+        v0x, v0y, v0z = v
         # --- setpoint interpretation (per axis; NaN = unused) ---
+        isnan = math.isnan
         if target.hold:
             if self._hold is None:
                 self._hold = (p[0], p[1], p[2])
-            pos_sp: list[float] = list(self._hold)
-            vel_ff = [0.0, 0.0, 0.0]
-            acc_ff = [0.0, 0.0, 0.0]
+            psx, psy, psz = self._hold
+            vsx = vsy = vsz = afx = afy = afz = 0.0
         else:
             self._hold = None
-            pos_sp = [float(x) for x in target.position_m]
-            vel_ff = [float(x) for x in target.velocity_mps]
-            acc_ff = [float(x) for x in target.accel_mps2]
+            psx, psy, psz = target.position_m.tolist()
+            vsx, vsy, vsz = target.velocity_mps.tolist()
+            afx, afy, afz = target.accel_mps2.tolist()
+            vsx = 0.0 if isnan(vsx) else vsx
+            vsy = 0.0 if isnan(vsy) else vsy
+            vsz = 0.0 if isnan(vsz) else vsz
+            afx = 0.0 if isnan(afx) else afx
+            afy = 0.0 if isnan(afy) else afy
+            afz = 0.0 if isnan(afz) else afz
+        usx, usy, usz = not isnan(psx), not isnan(psy), not isnan(psz)
         w = wind.sample(self._t, np.array(p))
-        wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+        wx, wy, wz = w.tolist()
         self._wind = [wx, wy, wz]
-        n_sub = max(1, round(dt_s * c.physics_rate_hz))
-        h = dt_s / n_sub
-        alpha = 1.0 - math.exp(-h / c.tau_thrust_s)
-        kph, kpv = c.vel_p_h_per_s, c.vel_p_v_per_s
-        kih, kiv = c.vel_i_h_per_s2 * h, c.vel_i_v_per_s2 * h
-        kpos = c.pos_p_per_s
-        c1, c2 = c.drag_linear_per_s, c.drag_quadratic_per_m
+        if dt_s != self._dt_cache:
+            self._dt_cache = dt_s
+            n_sub = max(1, round(dt_s * c.physics_rate_hz))
+            h = dt_s / n_sub
+            self._sub = (n_sub, h, 1.0 - math.exp(-h / c.tau_thrust_s))
+        n_sub, h, alpha = self._sub
+        kph, kpv, kih, kiv, kpos, c1, c2 = self._gains
+        kih *= h
+        kiv *= h
         f_max = self._f_max
         f_max2 = f_max * f_max
         tan_tilt = self._tan_tilt
-        vsx, vsy, vsz = (0.0 if math.isnan(x) else x for x in vel_ff)
-        afx, afy, afz = (0.0 if math.isnan(x) else x for x in acc_ff)
-        psx, psy, psz = pos_sp
-        usx, usy, usz = not math.isnan(psx), not math.isnan(psy), not math.isnan(psz)
         px, py, pz = p
         vx, vy, vz = v
         fx, fy, fz = f
@@ -177,6 +193,6 @@ class PointMassPlant:
         self._f = [fx, fy, fz]
         self._i = [ix, iy, iz]
         self._t += dt_s
-        self._a = [(vx - v0[0]) / dt_s, (vy - v0[1]) / dt_s, (vz - v0[2]) / dt_s]
+        self._a = [(vx - v0x) / dt_s, (vy - v0y) / dt_s, (vz - v0z) / dt_s]
         self._state = self._make_state()
         return self._state

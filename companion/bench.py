@@ -1,0 +1,170 @@
+"""``companion bench``: measure, on this machine, what the targets are stated in.
+
+Every figure is measured afresh in this run; nothing is asserted here (speed is reported,
+not tested). ``quick=True`` shrinks the samples so the command can be exercised in tests.
+"""
+
+from __future__ import annotations
+
+import math
+import platform
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from companion.planner.fuzzy import benchmark_fuzzy, load_fuzzy_config
+from companion.planner.planner import Planner
+from companion.planner.types import ObstacleSet, VehicleState
+from companion.scenario.models import Scenario, load_scenario
+from companion.sim.runner import build_planner, run_scenario
+
+__all__ = ["TARGETS", "bench_planner_step", "machine_info", "run_bench"]
+
+#: key -> (comparison, target) as the issues state them
+TARGETS: dict[str, tuple[str, float]] = {
+    "fuzzy_speedup": (">=", 10_000.0),
+    "fuzzy_max_err": ("<=", 0.005),
+    "planner_step_us.4.p50": ("<=", 25.0),
+    "planner_step_us.1024.p50": ("<=", 150.0),
+    "sim_realtime_factor": (">=", 400.0),
+    "physics_steps_per_s": (">=", 40_000.0),
+    "sim_quadrotor_realtime_factor": (">=", 100.0),
+}
+
+
+def machine_info() -> dict[str, Any]:
+    import os  # noqa: PLC0415
+
+    return {
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "processor": platform.processor() or platform.machine(),
+        "cpus": os.cpu_count(),
+        "numpy": np.__version__,
+    }
+
+
+def _obstacle_field(n: int, seed: int) -> ObstacleSet:
+    """``n`` obstacles around the vehicle (at the origin), some inside their fields."""
+    rng = np.random.default_rng(seed)
+    centers = rng.uniform(-20.0, 20.0, size=(n, 3))
+    centers[:, 2] = rng.uniform(-25.0, -5.0, size=n)
+    # keep the vehicle itself out of every obstacle so the field is in its normal regime
+    radii = rng.uniform(0.3, 1.5, size=n)
+    vel = np.zeros((n, 3))
+    vel[: n // 4] = rng.normal(0.0, 2.0, size=(n // 4, 3))
+    hh = np.where(rng.random(n) < 0.5, rng.uniform(0.0, 10.0, size=n), 0.0)
+    return ObstacleSet(tuple(f"o{i}" for i in range(n)), centers, vel, radii, hh)
+
+
+def bench_planner_step(
+    planner: Planner, n_obstacles: int, n_steps: int, seed: int = 0
+) -> dict[str, float]:
+    """p50 and p99 of one full planner step (fuzzy + forces + limits), in microseconds."""
+    obstacles = _obstacle_field(n_obstacles, seed)
+    planner.reset()
+    rng = np.random.default_rng(seed + 1)
+    p0 = np.array(planner.path.sample(0.0)[0])
+    # a vehicle wandering near the path start, so the error and the field both vary
+    positions = p0 + rng.normal(0.0, 2.0, size=(n_steps, 3))
+    velocities = rng.normal(0.0, 1.5, size=(n_steps, 3))
+    # the obstacle field is centred on the path start
+    obstacles.center_ned_m[:] += p0 - np.array((0.0, 0.0, -15.0))
+    dt = 1.0 / planner.config.rate_hz
+    times = np.empty(n_steps)
+    clock = time.perf_counter
+    for k in range(n_steps):
+        st = VehicleState(k * dt, positions[k], velocities[k])
+        t0 = clock()
+        planner.step(st, obstacles)
+        times[k] = clock() - t0
+    us = times * 1e6
+    return {
+        "p50": round(float(np.percentile(us, 50)), 2),
+        "p99": round(float(np.percentile(us, 99)), 2),
+    }
+
+
+def _realtime_factor(run: Callable[[], dict[str, Any]]) -> float:
+    m = run()
+    return round(float(m["duration_s"]) / float(m["wall_s"]), 1)
+
+
+def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[str, Any]:
+    sc = scenario or load_scenario("paper")
+    out: dict[str, Any] = {}
+    fz = benchmark_fuzzy(
+        load_fuzzy_config(sc.planner.fuzzy_path()),
+        n_points=1000,
+        n_timed_skfuzzy=5 if quick else 30,
+    )
+    for k in ("fuzzy_skfuzzy_us", "fuzzy_compiled_us", "fuzzy_speedup", "fuzzy_max_err"):
+        out[k] = round(float(fz[k]), 6 if k == "fuzzy_max_err" else 3)
+    planner = build_planner(sc, "fpid")
+    steps = 300 if quick else 5000
+    out["planner_step_us"] = {str(n): bench_planner_step(planner, n, steps) for n in (4, 64, 1024)}
+    short = sc.model_copy(update={"duration_s": 40.0}) if quick else sc
+    out["sim_realtime_factor"] = _realtime_factor(lambda: run_scenario(short).metrics)
+    try:
+        from sim_bridge.vehicle.bench import measure_physics_steps_per_s  # noqa: PLC0415
+    except ImportError:
+        out["physics_steps_per_s"] = None
+        out["sim_quadrotor_realtime_factor"] = None
+    else:
+        out["physics_steps_per_s"] = round(measure_physics_steps_per_s(0.3 if quick else 2.0), 0)
+        out["sim_quadrotor_realtime_factor"] = _realtime_factor(
+            lambda: run_scenario(short, plant="quadrotor").metrics
+        )
+    out["machine"] = machine_info()
+    return out
+
+
+def _lookup(results: dict[str, Any], dotted: str) -> Any:
+    cur: Any = results
+    for part in dotted.split("."):
+        if not isinstance(cur, dict) or part not in cur:
+            return None
+        cur = cur[part]
+    return cur
+
+
+def format_bench(results: dict[str, Any]) -> str:
+    lines = [f"{'measure':36} {'value':>14}  target"]
+    flat: list[tuple[str, Any]] = []
+    for k, v in results.items():
+        if k == "machine":
+            continue
+        if isinstance(v, dict):
+            for n, d in v.items():
+                for q, x in d.items():
+                    flat.append((f"{k}.{n}.{q}", x))
+        else:
+            flat.append((k, v))
+    for name, value in flat:
+        tgt = TARGETS.get(name)
+        shown = "n/a" if value is None else f"{value:,.6g}"
+        if tgt is None or value is None:
+            mark = ""
+        else:
+            op, x = tgt
+            ok = value >= x if op == ">=" else value <= x
+            mark = f"{op} {x:,g}  {'met' if ok else 'MISSED'}"
+        lines.append(f"{name:36} {shown:>14}  {mark}")
+    m = results.get("machine", {})
+    lines.append(
+        f"machine: {m.get('processor')} x{m.get('cpus')}, Python {m.get('python')}, "
+        f"numpy {m.get('numpy')}"
+    )
+    return "\n".join(lines)
+
+
+def targets_met(results: dict[str, Any]) -> dict[str, bool]:
+    met: dict[str, bool] = {}
+    for name, (op, x) in TARGETS.items():
+        v = _lookup(results, name)
+        if v is None or (isinstance(v, float) and math.isnan(v)):
+            continue
+        met[name] = v >= x if op == ">=" else v <= x
+    return met

@@ -1,0 +1,131 @@
+"""The ``companion`` command: parse arguments, load configuration, run; nothing else.
+
+Exit codes: 0 success; 1 the run failed its goal (``sim``: not completed, or a
+collision); 2 bad input (a bad scenario or configuration file, bad arguments).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+from companion import __version__
+from companion.errors import ConfigError
+
+__all__ = ["main"]
+
+EXIT_OK = 0
+EXIT_FAILED = 1
+EXIT_BAD_INPUT = 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="companion",
+        description="FPID-APFM offboard companion: planner, simulation and tools.",
+    )
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser(
+        "sim", help="fly a scenario in-process in simulated time and print its metrics"
+    )
+    sim.add_argument(
+        "--scenario",
+        default="paper",
+        help="scenario file, or a name from configs/scenarios (default: paper)",
+    )
+    sim.add_argument("--planner", choices=("fpid", "classic"), help="override the scenario's")
+    sim.add_argument(
+        "--plant",
+        choices=("pointmass", "quadrotor"),
+        default="pointmass",
+        help="vehicle model (default: pointmass)",
+    )
+    sim.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
+    bench = sub.add_parser("bench", help="measure speed and accuracy on this machine")
+    bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    bench.add_argument(
+        "--quick", action="store_true", help="small samples (a smoke run, not the figures)"
+    )
+    return ap
+
+
+_SIM_ROWS = (
+    ("completed", "completed"),
+    ("collisions", "collisions (ticks)"),
+    ("min_clearance_m", "min clearance (m)"),
+    ("tracking_rms_m", "tracking RMS (m)"),
+    ("path_length_m", "path length (m)"),
+    ("rms_jerk_mps3", "RMS jerk (m/s^3)"),
+    ("max_speed_mps", "max speed (m/s)"),
+    ("max_lateral_accel_mps2", "max lateral accel (m/s^2)"),
+    ("max_tilt_deg", "max tilt (deg)"),
+    ("limit_violations", "limit violations"),
+    ("escape_episodes", "local-minimum escapes"),
+    ("duration_s", "simulated time (s)"),
+    ("wall_s", "wall time (s)"),
+    ("realtime_factor", "real-time factor"),
+)
+
+
+_MAX_SHOWN = 8
+
+
+def _print_sim(m: dict[str, Any]) -> None:
+    print(f"scenario {m['scenario']}  planner {m['planner']}  plant {m['plant']}")
+    for key, label in _SIM_ROWS:
+        print(f"  {label:28} {m[key]}")
+    by = m["min_clearance_by_obstacle_m"]
+    shown = sorted(by.items(), key=lambda kv: math.inf if kv[1] is None else kv[1])[:_MAX_SHOWN]
+    more = f" (closest {_MAX_SHOWN} of {len(by)})" if len(by) > _MAX_SHOWN else ""
+    print(f"  min clearance by obstacle (m){more}:")
+    for k, v in shown:
+        print(f"    {k:26} {v}")
+
+
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from companion.scenario.models import load_scenario  # noqa: PLC0415
+    from companion.sim.runner import run_scenario  # noqa: PLC0415
+
+    scenario = load_scenario(args.scenario)
+    result = run_scenario(scenario, planner=args.planner, plant=args.plant)
+    m = result.metrics
+    if args.json:
+        print(json.dumps(m))
+    else:
+        _print_sim(m)
+    return EXIT_OK if m["completed"] and m["collisions"] == 0 else EXIT_FAILED
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from companion.bench import format_bench, run_bench  # noqa: PLC0415
+
+    results = run_bench(quick=args.quick)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        print(format_bench(results))
+    return EXIT_OK
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.command == "sim":
+            return _cmd_sim(args)
+        if args.command == "bench":
+            return _cmd_bench(args)
+    except ConfigError as exc:
+        print(f"companion: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    raise AssertionError(args.command)  # argparse rejects unknown commands
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,38 @@
+"""Shared fixtures: the shipped configs, and a fuzzy-table cache private to the test run."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, settings
+
+from companion.config import config_dir
+
+settings.register_profile("default", deadline=None, suppress_health_check=[HealthCheck.too_slow])
+settings.register_profile(
+    "ci", deadline=None, max_examples=200, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.load_profile("default")
+
+CONFIGS = config_dir()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Keep the test run from reading or writing the user's ~/.cache.
+
+    Set before collection, since test modules compile the fuzzy system at import.
+    """
+    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="fpid-test-cache-")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    shutil.rmtree(os.environ.get("XDG_CACHE_HOME", ""), ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def configs() -> Path:
+    return CONFIGS
