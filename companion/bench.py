@@ -87,9 +87,13 @@ def bench_planner_step(
     }
 
 
-def _realtime_factor(run: Callable[[], dict[str, Any]]) -> float:
-    m = run()
-    return round(float(m["duration_s"]) / float(m["wall_s"]), 1)
+def _realtime_factor(run: Callable[[], dict[str, Any]], repeats: int) -> float:
+    """Simulated seconds per wall second, best of ``repeats`` runs (least disturbed)."""
+    best = 0.0
+    for _ in range(repeats):
+        m = run()
+        best = max(best, float(m["duration_s"]) / float(m["wall_s"]))
+    return round(best, 1)
 
 
 def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[str, Any]:
@@ -106,7 +110,8 @@ def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[
     steps = 300 if quick else 5000
     out["planner_step_us"] = {str(n): bench_planner_step(planner, n, steps) for n in (4, 64, 1024)}
     short = sc.model_copy(update={"duration_s": 40.0}) if quick else sc
-    out["sim_realtime_factor"] = _realtime_factor(lambda: run_scenario(short).metrics)
+    reps = 1 if quick else 3
+    out["sim_realtime_factor"] = _realtime_factor(lambda: run_scenario(short).metrics, reps)
     try:
         from sim_bridge.vehicle.bench import measure_physics_steps_per_s  # noqa: PLC0415
     except ImportError:
@@ -115,7 +120,7 @@ def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[
     else:
         out["physics_steps_per_s"] = round(measure_physics_steps_per_s(0.3 if quick else 2.0), 0)
         out["sim_quadrotor_realtime_factor"] = _realtime_factor(
-            lambda: run_scenario(short, plant="quadrotor").metrics
+            lambda: run_scenario(short, plant="quadrotor").metrics, reps
         )
     out["machine"] = machine_info()
     return out

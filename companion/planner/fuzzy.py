@@ -416,7 +416,7 @@ class FuzzyGains(NamedTuple):
     """Scheduled gains in physical units, each saturated to its configured range."""
 
     k_a: float  # attractive gain [1/s^2]
-    k_b: float  # repulsive gain [m^3/s^2]
+    k_b: float  # repulsive gain [m^4/s^2]
     zeta: float  # damping ratio [-]
 
 

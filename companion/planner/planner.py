@@ -382,8 +382,11 @@ class Planner:
             cx, cy, cz = vx + ox * k, vy + oy * k, vz + oz * k
         clip = fence_limit_velocity(px, py, pz, cx, cy, cz, self._fence)
         sx, sy, sz = limit_velocity(clip.vx, clip.vy, clip.vz, lim)
-        ax, ay, az = _drop_pushing(ax, ay, az, clip, sx, sy, sz)
-        ax, ay, az = limit_accel(ax, ay, az, lim)
+        if clip.clipped or (sx, sy, sz) != (clip.vx, clip.vy, clip.vz):
+            ax, ay, az = _drop_pushing(ax, ay, az, clip, sx, sy, sz)
+            # dropping parts only shrinks the lateral part, but moving a_z toward 0 can
+            # tighten the tilt and thrust caps: limit again
+            ax, ay, az = limit_accel(ax, ay, az, lim)
         if not (
             isfinite(sx)
             and isfinite(sy)

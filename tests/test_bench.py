@@ -1,0 +1,46 @@
+"""``companion bench`` runs and reports every figure the issues name (values not asserted
+against targets: speed is reported, not tested)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+from companion.cli import main
+
+
+def test_bench_quick_json_has_every_key(capsys):
+    assert main(["bench", "--quick", "--json"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    for k in ("fuzzy_skfuzzy_us", "fuzzy_compiled_us", "fuzzy_speedup", "fuzzy_max_err"):
+        assert isinstance(r[k], float)
+        assert math.isfinite(r[k])
+        assert r[k] > 0
+    assert r["fuzzy_speedup"] == round(r["fuzzy_skfuzzy_us"] / r["fuzzy_compiled_us"], 3) or (
+        abs(r["fuzzy_speedup"] - r["fuzzy_skfuzzy_us"] / r["fuzzy_compiled_us"])
+        < 0.01 * r["fuzzy_speedup"]
+    )
+    # the accuracy is a property of the code, not of the machine: it is checked
+    assert r["fuzzy_max_err"] <= 0.005
+    assert set(r["planner_step_us"]) == {"4", "64", "1024"}
+    for v in r["planner_step_us"].values():
+        assert 0 < v["p50"] <= v["p99"]
+    assert r["sim_realtime_factor"] > 0
+    assert r["machine"]["cpus"] >= 1
+
+
+def test_bench_human_table(capsys):
+    from companion.bench import format_bench
+
+    text = format_bench(
+        {
+            "fuzzy_speedup": 20000.0,
+            "fuzzy_max_err": 0.01,
+            "planner_step_us": {"4": {"p50": 10.0, "p99": 20.0}},
+            "machine": {"processor": "x", "cpus": 2, "python": "3", "numpy": "2"},
+        }
+    )
+    assert "fuzzy_speedup" in text
+    assert "met" in text
+    assert "MISSED" in text  # 0.01 > 0.005
+    assert "planner_step_us.4.p50" in text
