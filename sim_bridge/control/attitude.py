@@ -152,8 +152,14 @@ class AttitudeController:
                 mw = -mw
                 mz = -mz
             w = self._w
-            cw = math.cos(w * math.acos(min(mw, 1.0)))
-            sz = math.sin(w * math.asin(1.0 if mz > 1.0 else (max(mz, -1.0))))
+            if mw > 1.0:
+                mw = 1.0
+            if mz > 1.0:
+                mz = 1.0
+            elif mz < -1.0:
+                mz = -1.0
+            cw = math.cos(w * math.acos(mw))
+            sz = math.sin(w * math.asin(mz))
             # q_d' = q_red (cw, 0, 0, sz)
             dw = aw * cw - az * sz
             dx = ax * cw + ay * sz
@@ -174,8 +180,16 @@ class AttitudeController:
         r = k * ezz + ff * r33
         m = self._max_rp
         my = self._max_yaw
-        return (
-            m if p > m else (max(p, -m)),
-            m if q > m else (max(q, -m)),
-            my if r > my else (max(r, -my)),
-        )
+        if p > m:
+            p = m
+        elif p < -m:
+            p = -m
+        if q > m:
+            q = m
+        elif q < -m:
+            q = -m
+        if r > my:
+            r = my
+        elif r < -my:
+            r = -my
+        return (p, q, r)

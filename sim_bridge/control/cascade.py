@@ -88,9 +88,19 @@ class MulticopterController:
         self,
         position: tuple[float, float, float],
         velocity: tuple[float, float, float],
+        *,
+        landed: bool = False,
     ) -> None:
-        """Position/velocity loops; sets the attitude setpoint and collective thrust."""
-        fx, fy, fz, yaw_sp, yaw_rate = self.position.update(position, velocity)
+        """Position/velocity loops; sets the attitude setpoint and collective thrust.
+
+        ``landed``: the integrators are zeroed and held (PX4's land detector does this), so
+        nothing winds up while the vehicle sits on the ground.
+        """
+        if landed:
+            self.reset_integrals()
+        fx, fy, fz, yaw_sp, yaw_rate = self.position.update(
+            position, velocity, integrate=not landed
+        )
         q_sp = attitude_from_thrust(fx, fy, fz, yaw_sp)
         self.attitude_setpoint = q_sp
         self.attitude.set_setpoint(q_sp, yaw_rate)

@@ -213,8 +213,13 @@ class PositionController:
         self,
         position: tuple[float, float, float],
         velocity: tuple[float, float, float],
+        *,
+        integrate: bool = True,
     ) -> tuple[float, float, float, float, float]:
-        """One outer-loop period: ``(Fx, Fy, Fz)`` thrust (N, NED), yaw sp, yaw-rate ff."""
+        """One outer-loop period: ``(Fx, Fy, Fz)`` thrust (N, NED), yaw sp, yaw-rate ff.
+
+        ``integrate=False`` holds the velocity integrators (on the ground).
+        """
         dt = self._dt
         mode = self._mode
         if self._v_prev is None:
@@ -270,7 +275,7 @@ class PositionController:
         # 4. integrate with back-calculation anti-windup
         achieved = (fx / m, fy / m, self._g - up / m)
         for k in range(3):
-            if mode[k] == AxisMode.ACCEL:
+            if mode[k] == AxisMode.ACCEL or not integrate:
                 continue
             kp = self._kp_vel[k]
             e = err_v[k]

@@ -88,10 +88,22 @@ class RateController:
         if not freeze_roll_pitch:
             k = self._ki_dt_rp
             i = self._ix + k * ep
-            self._ix = lim if i > lim else (max(i, -lim))
+            if i > lim:
+                i = lim
+            elif i < -lim:
+                i = -lim
+            self._ix = i
             i = self._iy + k * eq
-            self._iy = lim if i > lim else (max(i, -lim))
+            if i > lim:
+                i = lim
+            elif i < -lim:
+                i = -lim
+            self._iy = i
         if not freeze_yaw:
             i = self._iz + self._ki_dt_y * er
-            self._iz = lim if i > lim else (max(i, -lim))
+            if i > lim:
+                i = lim
+            elif i < -lim:
+                i = -lim
+            self._iz = i
         return (self._ixx * ax, self._iyy * ay, self._izz * az)

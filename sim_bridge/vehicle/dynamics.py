@@ -305,10 +305,24 @@ class QuadrotorDynamics:
         the wind ``(wx, wy, wz)`` (NED, m/s), held over the step."""
         lo = self._w_idle
         hi = self._w_max
-        c1 = lo if c1 < lo else (min(c1, hi))
-        c2 = lo if c2 < lo else (min(c2, hi))
-        c3 = lo if c3 < lo else (min(c3, hi))
-        c4 = lo if c4 < lo else (min(c4, hi))
+        # the ESC's range (an inline clamp: min/max calls cost more than the arithmetic);
+        # "not >=" also sends a NaN command to idle
+        if not c1 >= lo:
+            c1 = lo
+        elif c1 > hi:
+            c1 = hi
+        if not c2 >= lo:
+            c2 = lo
+        elif c2 > hi:
+            c2 = hi
+        if not c3 >= lo:
+            c3 = lo
+        elif c3 > hi:
+            c3 = hi
+        if not c4 >= lo:
+            c4 = lo
+        elif c4 > hi:
+            c4 = hi
         w1, w2, w3, w4 = self._w
         eh = self._e_half
         ef = self._e_full

@@ -159,11 +159,9 @@ class QuadrotorPlant:
         for _ in range(n):
             if count == 0:
                 x = dyn.x
-                if dyn.landed:
-                    ctrl.reset_integrals()
                 dyn.update_supply(outer_dt)
                 ctrl.set_rotor_limits(dyn.idle_rotor_speed_radps, dyn.max_rotor_speed_radps)
-                ctrl.update_outer((x[0], x[1], x[2]), (x[3], x[4], x[5]))
+                ctrl.update_outer((x[0], x[1], x[2]), (x[3], x[4], x[5]), landed=dyn.landed)
                 count = every
             count -= 1
             _, _, _, _, _, _, qw, qx, qy, qz, p, q, r = dyn.x
