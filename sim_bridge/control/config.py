@@ -113,8 +113,8 @@ class ControllerConfig(StrictModel):
         description="position + velocity loop rate, Hz (attitude, rate and mixer run at the "
         "physics rate)",
     )
-    position: PositionGains = PositionGains()
-    velocity: VelocityGains = VelocityGains()
-    thrust: ThrustLimits = ThrustLimits()
-    attitude: AttitudeGains = AttitudeGains()
-    rate: RateGains = RateGains()
+    position: PositionGains = Field(PositionGains(), description="position loop, 1/s, m/s")
+    velocity: VelocityGains = Field(VelocityGains(), description="velocity PID, 1/s, 1/s^2")
+    thrust: ThrustLimits = Field(ThrustLimits(), description="tilt (rad), thrust fractions")
+    attitude: AttitudeGains = Field(AttitudeGains(), description="attitude P loop, 1/s, rad/s")
+    rate: RateGains = Field(RateGains(), description="body-rate PID, 1/s, 1/s^2")

@@ -168,12 +168,14 @@ class AirframeConfig(StrictModel):
     """A whole vehicle: body, rotors, power, drag, physics rate and flight controller."""
 
     name: str = Field(description="airframe name")
-    body: BodyConfig
-    rotors: RotorConfig
-    power: PowerConfig = PowerConfig()
-    drag: DragConfig = DragConfig()
-    physics: PhysicsConfig = PhysicsConfig()
-    controller: ControllerConfig = ControllerConfig()
+    body: BodyConfig = Field(description="rigid body: kg, kg m^2, m")
+    rotors: RotorConfig = Field(description="rotors and motors: N/(rad/s)^2, s, (rad/s)/V")
+    power: PowerConfig = Field(PowerConfig(), description="motor supply: V, A h, ohm")
+    drag: DragConfig = Field(DragConfig(), description="drag on the airspeed: N/(m/s)")
+    physics: PhysicsConfig = Field(PhysicsConfig(), description="integration: Hz, m/s^2")
+    controller: ControllerConfig = Field(
+        ControllerConfig(), description="the flight controller's gains and limits"
+    )
 
     @model_validator(mode="after")
     def _consistent(self) -> AirframeConfig:

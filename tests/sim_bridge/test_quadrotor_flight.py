@@ -84,6 +84,22 @@ def test_the_step_figures_hold_in_a_10_mps_wind(wind_n):
     assert settle < 2.0
 
 
+def test_the_thrust_limit_of_eq_3_caps_the_commanded_climb():
+    from sim_bridge.vehicle.performance import climb_rate_limit_mps
+
+    pos = AF.controller.position.model_copy(update={"max_climb_mps": 50.0})
+    af = AF.model_copy(update={"controller": AF.controller.model_copy(update={"position": pos})})
+    plant = QuadrotorPlant.from_config(af, initial_position_ned_m=(0.0, 0.0, -10.0))
+    states = fly(plant, vel(0.0, 0.0, -30.0), 15.0, build_wind(CALM, 0))
+    climb = np.array([-s.velocity_ned_mps[2] for s in states])
+    cap = climb_rate_limit_mps(af)  # every rotor at k_v V_max: F_t = k_t V_max
+    assert climb.max() <= cap
+    # the controller asks for its maximum collective thrust and gets that climb rate
+    ctl_cap = climb_rate_limit_mps(af, af.controller.thrust.max_thrust_fraction * af.max_thrust_n)
+    assert climb[-1] == pytest.approx(ctl_cap, rel=0.01)
+    assert ctl_cap > 0.9 * cap
+
+
 def test_position_step_settles_without_overshoot():
     plant = QuadrotorPlant.from_config(initial_position_ned_m=(0.0, 0.0, -20.0))
     target = TargetLocalNed(position_m=np.array([5.0, 0.0, -20.0]))
