@@ -79,6 +79,18 @@ class MulticopterController:
     ) -> None:
         self.position.hold_here(position, velocity, yaw)
 
+    def preload(
+        self,
+        q_sp: tuple[float, float, float, float],
+        thrust_n: float,
+        velocity_integrals_mps2: tuple[float, float, float],
+    ) -> None:
+        """Start from a trim: attitude setpoint, collective thrust, velocity integrators."""
+        self.attitude_setpoint = q_sp
+        self.attitude.set_setpoint(q_sp, 0.0)
+        self._thrust_n = thrust_n
+        self.position.set_integrals(*velocity_integrals_mps2)
+
     def reset_integrals(self) -> None:
         """Zero every integrator (the vehicle is on the ground)."""
         self.position.reset_integrals()

@@ -75,6 +75,7 @@ class PositionController:
         self._vmax_up = pos.max_climb_mps
         self._vmax_down = pos.max_descent_mps
         self._a_brake = pos.brake_accel_mps2
+        self._max_yaw_rate = config.attitude.max_rate_yaw_rps
         self._tan_tilt = math.tan(thr.max_tilt_rad)
         self._min_frac = thr.min_thrust_fraction
         self._max_frac = thr.max_thrust_fraction
@@ -112,6 +113,11 @@ class PositionController:
     def reset_integrals(self) -> None:
         """Zero the velocity integrators (on the ground, PX4's land detector does this)."""
         self._i = [0.0, 0.0, 0.0]
+
+    def set_integrals(self, ax: float, ay: float, az: float) -> None:
+        """Preload the velocity integrators (m/s^2, NED, clamped), e.g. with a trim."""
+        lim = self._i_lim
+        self._i = [min(max(a, -m), m) for a, m in zip((ax, ay, az), lim, strict=True)]
 
     @property
     def integrals(self) -> tuple[float, float, float]:
@@ -172,6 +178,7 @@ class PositionController:
                 self._axis_latched[k] = True
         yaw = float(target.yaw_rad)
         rate = float(target.yaw_rate_rps)
+        rate = min(max(rate, -self._max_yaw_rate), self._max_yaw_rate) if _finite(rate) else rate
         if _finite(yaw):
             self._yaw_mode = _YAW_ABS
             self._yaw_sp = yaw

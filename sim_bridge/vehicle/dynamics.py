@@ -140,10 +140,11 @@ class QuadrotorDynamics:
         if scatter > 0.0:
             rng = np.random.default_rng(seed)
             dev = np.clip(rng.standard_normal(4) * scatter, -3 * scatter, 3 * scatter)
-            kfs = tuple(float(kf * (1.0 + e)) for e in dev)
+            e1, e2, e3, e4 = (float(e) for e in dev)
+            kfs = (kf * (1.0 + e1), kf * (1.0 + e2), kf * (1.0 + e3), kf * (1.0 + e4))
         else:
             kfs = (kf, kf, kf, kf)
-        self.rotor_thrust_coefficients = kfs
+        self.rotor_thrust_coefficients: tuple[float, float, float, float] = kfs
         self._kf1, self._kf2, self._kf3, self._kf4 = kfs
         self._d = d
         self._c = rot.torque_coefficient_nm_per_radps2 / kf

@@ -13,10 +13,14 @@ wind)`` is one control period of the caller (the planner's tick, e.g. 20 ms):
    outer_loop_rate_hz`` steps the outer loop (position, velocity) and the supply (battery
    voltage, rotor-speed limit) are updated first, as on a PX4 vehicle.
 
-The plant starts airborne in hover (rotors at hover speed, level, holding its initial
-position) when the initial position is above the ground (z < 0), else landed with the rotors
-stopped. Its state is the truth (no sensor noise); ``seed`` draws the per-rotor thrust
-scatter, if the airframe has any, so a run is a deterministic function of its seeds.
+The plant starts airborne in hover, holding its initial position, when the initial position
+is above the ground (z < 0), else landed with the rotors stopped. Airborne, it is trimmed for
+the air it meets at its first step, as a vehicle that has been hovering there would be: the
+attitude and rotor speeds that balance weight and drag on the airspeed ``v0 - wind`` (a
+fixed-point iteration on the body-axis drag), and the velocity integrators holding that
+drag (what they would have converged to). Its state is the truth (no sensor noise);
+``seed`` draws the per-rotor thrust scatter, if the airframe has any, so a run is a
+deterministic function of its seeds.
 
 Pure and synchronous: no sockets, no clock, no I/O in ``step``.
 """
@@ -27,6 +31,7 @@ import math
 
 import numpy as np
 
+from sim_bridge.control.attitude import attitude_from_thrust
 from sim_bridge.control.cascade import MulticopterController
 from sim_bridge.plant import FloatArray, PlantState, TargetLocalNed, WindModel
 from sim_bridge.vehicle.airframe import AirframeConfig, default_airframe
@@ -42,6 +47,12 @@ def _vec3(v: FloatArray | Vec3 | list[float], name: str) -> Vec3:
     if len(a) != 3 or not all(math.isfinite(c) for c in a):
         raise ValueError(f"{name} must be 3 finite numbers, got {v!r}")
     return (a[0], a[1], a[2])
+
+
+def _body_z(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """Body z axis in NED: the third column of R(q)."""
+    w, x, y, z = q
+    return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
 
 
 class QuadrotorPlant:
@@ -79,6 +90,7 @@ class QuadrotorPlant:
         self._outer_count = 0
         self._debt = 0.0
         self._t = t0_s
+        self._trimmed = False
         self.physics_steps = 0
         self._wind: Vec3 = (0.0, 0.0, 0.0)
         self._accel: Vec3 = (0.0, 0.0, 0.0)
@@ -132,10 +144,47 @@ class QuadrotorPlant:
             wind_ned_mps=np.array(self._wind),
         )
 
+    def _trim(self, wx: float, wy: float, wz: float) -> None:
+        """Attitude, rotor speeds and velocity integrators for steady flight in this wind."""
+        dyn = self.dynamics
+        m = self.airframe.body.mass_kg
+        g = self.airframe.physics.gravity_mps2
+        yaw = self.yaw_rad
+        q = dyn.quaternion
+        hover = dyn.hover_rotor_speeds()  # thrust m g
+        dx = dy = dz = 0.0
+        for _ in range(8):  # the drag depends a little on the attitude (body axes): iterate
+            dyn.set_state(quaternion_wxyz=q, rotor_speeds_radps=hover)
+            ax, ay, az = dyn.accel_now((wx, wy, wz))
+            bz = _body_z(q)
+            # drag per unit mass: the acceleration less gravity and the hover thrust (-g b_z)
+            dx = ax + g * bz[0]
+            dy = ay + g * bz[1]
+            dz = az + g * bz[2] - g
+            q = attitude_from_thrust(-m * dx, -m * dy, -m * (dz + g), yaw)
+        thrust = m * math.sqrt(dx * dx + dy * dy + (dz + g) * (dz + g))
+        thrust = min(
+            thrust, 4.0 * dyn.max_rotor_speed_radps**2 * min(dyn.rotor_thrust_coefficients)
+        )
+        k1, k2, k3, k4 = dyn.rotor_thrust_coefficients
+        f = 0.25 * thrust
+        dyn.set_state(
+            quaternion_wxyz=q,
+            rotor_speeds_radps=(
+                math.sqrt(f / k1),
+                math.sqrt(f / k2),
+                math.sqrt(f / k3),
+                math.sqrt(f / k4),
+            ),
+        )
+        # the velocity loop's output at zero error is -drag/m: that is where its integrators
+        # would have settled
+        self.controller.preload(q, thrust, (-dx, -dy, -dz))
+
     def step(self, target: TargetLocalNed, dt_s: float, wind: WindModel) -> PlantState:
         """Track ``target`` for ``dt_s`` seconds under ``wind``; return the new state."""
-        if not dt_s >= 0.0:
-            raise ValueError(f"dt_s must be >= 0, got {dt_s}")
+        if not 0.0 <= dt_s < math.inf:
+            raise ValueError(f"dt_s must be finite and >= 0, got {dt_s}")
         dyn = self.dynamics
         ctrl = self.controller
         x = dyn.x
@@ -144,6 +193,11 @@ class QuadrotorPlant:
         if not (math.isfinite(wx) and math.isfinite(wy) and math.isfinite(wz)):
             raise ValueError(f"wind model returned a non-finite wind {w!r}")
         self._wind = (wx, wy, wz)
+        if not self._trimmed:
+            self._trimmed = True
+            if not dyn.landed:
+                self._trim(wx, wy, wz)
+                x = dyn.x
         v_start = (x[3], x[4], x[5])
         ctrl.set_target(target, (x[0], x[1], x[2]), v_start, self.yaw_rad)
         self._debt += dt_s

@@ -66,6 +66,27 @@ def test_starts_in_hover_and_holding_needs_mg():
     assert plant.physics_steps == round(5.0 * AF.physics.rate_hz)
 
 
+def test_starts_trimmed_for_the_wind_it_meets():
+    from sim_bridge.vehicle.performance import trim_in_wind
+
+    plant = QuadrotorPlant.from_config(initial_position_ned_m=(0.0, 0.0, -20.0))
+    states = fly(
+        plant, TargetLocalNed(hold=True), 5.0, build_wind(WindConfig(mean_ned_mps=(8, 6, 0)), 0)
+    )
+    err = [np.linalg.norm(s.position_ned_m - (0.0, 0.0, -20.0)) for s in states]
+    assert max(err) < 0.02  # no start-up transient: it was already leaning into the wind
+    assert states[0].tilt_rad == pytest.approx(trim_in_wind(AF, 10.0).tilt_rad, abs=1e-3)
+    # the integrators hold the drag (per unit mass), by hand: the 10 m/s airspeed splits into
+    # body x (cos th) and body z (sin th), each with its own drag, projected back horizontally
+    th = trim_in_wind(AF, 10.0).tilt_rad
+    fx_b = (0.25 + 0.0245 * 10.0) * 10.0 * math.cos(th)
+    fz_b = (0.30 + 0.061 * 10.0) * 10.0 * math.sin(th)
+    drag_h = fx_b * math.cos(th) + fz_b * math.sin(th)
+    ix, iy, _ = plant.controller.position.integrals
+    assert math.hypot(ix, iy) * AF.body.mass_kg == pytest.approx(drag_h, rel=1e-3)
+    assert iy / ix == pytest.approx(6.0 / 8.0, rel=1e-3)
+
+
 @pytest.mark.parametrize(
     "axis_dir",
     [(1, 0, 0), (0, -1, 0), (1, 1, 0), (0, 0, -1), (0, 0, 1)],
