@@ -40,6 +40,7 @@ from sim_bridge.vehicle.dynamics import QuadrotorDynamics
 __all__ = ["QuadrotorPlant"]
 
 Vec3 = tuple[float, float, float]
+_STOPPED = (0.0, 0.0, 0.0, 0.0)
 
 
 def _vec3(v: FloatArray | Vec3 | list[float], name: str) -> Vec3:
@@ -98,7 +99,12 @@ class QuadrotorPlant:
         dyn = self.dynamics
         self.controller.set_rotor_limits(dyn.idle_rotor_speed_radps, dyn.max_rotor_speed_radps)
         self.controller.hold_here(dyn.position, (0.0, 0.0, 0.0), initial_yaw_rad)
+        self.motors_enabled = True
         self._state = self._make_state()
+
+    def set_motors_enabled(self, enabled: bool) -> None:
+        """Arm (True) or disarm (False): disarmed, every rotor is commanded to stop."""
+        self.motors_enabled = enabled
 
     @classmethod
     def from_config(
@@ -219,7 +225,7 @@ class QuadrotorPlant:
                 count = every
             count -= 1
             _, _, _, _, _, _, qw, qx, qy, qz, p, q, r = dyn.x
-            c = inner(qw, qx, qy, qz, p, q, r)
+            c = inner(qw, qx, qy, qz, p, q, r) if self.motors_enabled else _STOPPED
             phys(c[0], c[1], c[2], c[3], wx, wy, wz)
         self._outer_count = count
         self.last_rotor_commands = c

@@ -256,3 +256,28 @@ def test_any_finite_target_keeps_the_vehicle_sane(targets, z0):
             w_max = plant.dynamics.max_rotor_speed_radps
             assert all(0.0 <= c <= w_max * (1 + 1e-12) for c in plant.last_rotor_commands)
             assert all(0.0 <= w <= w_max for w in plant.dynamics.rotor_speeds)
+
+
+def test_disarmed_rotors_stop_and_the_vehicle_falls_or_rests():
+    """The SITL's disarm: motors off. On the ground it rests; in the air it falls."""
+    import numpy as np
+
+    from sim_bridge.plant import TargetLocalNed
+    from sim_bridge.vehicle.quadrotor import QuadrotorPlant
+    from sim_bridge.wind import WindConfig, build_wind
+
+    calm = build_wind(WindConfig(), 0)
+    ground = QuadrotorPlant.from_config(None, initial_position_ned_m=(0.0, 0.0, 0.0))
+    ground.set_motors_enabled(False)
+    up = TargetLocalNed(velocity_mps=np.array([0.0, 0.0, -2.0]))
+    for _ in range(100):
+        st = ground.step(up, 0.02, calm)
+    assert st.landed
+    assert st.position_ned_m[2] == 0.0
+    assert ground.last_rotor_commands == (0.0, 0.0, 0.0, 0.0)
+    air = QuadrotorPlant.from_config(None, initial_position_ned_m=(0.0, 0.0, -50.0))
+    air.set_motors_enabled(False)
+    calm2 = build_wind(WindConfig(), 0)
+    for _ in range(50):  # 1 s
+        st = air.step(TargetLocalNed(hold=True), 0.02, calm2)
+    assert st.velocity_ned_mps[2] > 7.0  # falling (rotors spinning down, drag small)
