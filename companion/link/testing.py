@@ -1,0 +1,56 @@
+"""In-memory test helpers for the sans-IO link layer: two codecs wired back to back.
+
+:class:`ConnectionPair` is the MAVLink counterpart of the ``ConnectionPair`` helpers of h11 and
+wsproto: what one end sends is fed straight into the other end, so protocol code is tested
+without sockets, threads or clocks. An optional ``wire`` function sits in the middle to
+corrupt, split or drop bytes, and ``chunk`` feeds the receiver in pieces of that many bytes
+(1 = a serial line delivering one byte at a time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from companion.link.codec import LocalProtocolError, MavlinkCodec, MavMessage
+
+__all__ = ["ConnectionPair"]
+
+
+class ConnectionPair:
+    """Two codecs, ``a`` and ``b``, connected in memory in both directions."""
+
+    def __init__(
+        self,
+        *,
+        a: MavlinkCodec,
+        b: MavlinkCodec,
+        wire: Callable[[bytes], bytes] | None = None,
+        chunk: int | None = None,
+    ) -> None:
+        if chunk is not None and chunk < 1:
+            raise LocalProtocolError(f"chunk = {chunk!r}: must be >= 1 or None")
+        self.a = a
+        self.b = b
+        self.wire = wire
+        self.chunk = chunk
+
+    def a_to_b(self, *msgs: MavMessage) -> list[MavMessage]:
+        """``a`` sends ``msgs``; return what ``b`` received."""
+        return self._carry(self.a, self.b, msgs)
+
+    def b_to_a(self, *msgs: MavMessage) -> list[MavMessage]:
+        """``b`` sends ``msgs``; return what ``a`` received."""
+        return self._carry(self.b, self.a, msgs)
+
+    def _carry(
+        self, sender: MavlinkCodec, receiver: MavlinkCodec, msgs: tuple[MavMessage, ...]
+    ) -> list[MavMessage]:
+        data = b"".join(sender.send(m) for m in msgs)
+        if self.wire is not None:
+            data = self.wire(data)
+        if self.chunk is None:
+            return receiver.receive_data(data)
+        out: list[MavMessage] = []
+        for i in range(0, len(data), self.chunk):
+            out.extend(receiver.receive_data(data[i : i + self.chunk]))
+        return out
