@@ -331,6 +331,18 @@ def setpoint_violations(
         return ["non_finite"]
     vert = GRAVITY_MPS2 - az
     a_lat = math.sqrt(ax * ax + ay * ay)
+    h2 = vx * vx + vy * vy
+    # fast path (the common case, every tick of a flight): all limits hold
+    if (
+        h2 <= (lim.speed_h + tol) ** 2
+        and -lim.speed_up - tol <= vz <= lim.speed_down + tol
+        and a_lat <= lim.accel_lat + tol
+        and -lim.accel_up - tol <= az <= lim.accel_down + tol
+        and vert > 0.0
+        and a_lat <= vert * lim.tan_tilt + tol
+        and a_lat * a_lat + vert * vert <= (lim.f_max + tol) ** 2
+    ):
+        return []
     checks = (
         ("speed_horizontal", math.sqrt(vx * vx + vy * vy) - lim.speed_h),
         ("speed_up", -vz - lim.speed_up),

@@ -342,7 +342,11 @@ class Planner:
         fx, fy, fz = fax + frx, fay + fry, faz + frz
 
         # 5. local minima
-        escaping = self._escape_on and self._escape_update(
+        esc = s.escape
+        # the detector only has work while stalled, escaping or inside a repulsive field
+        escaping = (
+            self._escape_on and (esc.active or esc.stall_s > 0.0 or rep.active > 0)
+        ) and self._escape_update(
             dt,
             e,
             math.hypot(vx, vy),

@@ -42,7 +42,7 @@ class PointMassConfig(StrictModel):
     vel_p_v_per_s: float = Field(4.0, ge=0, description="vertical velocity P, 1/s")
     vel_i_v_per_s2: float = Field(2.0, ge=0, description="vertical velocity I, 1/s^2")
     pos_p_per_s: float = Field(0.95, ge=0, description="position P (hold), 1/s")
-    physics_rate_hz: float = Field(100.0, gt=0, le=10_000, description="Hz")
+    physics_rate_hz: float = Field(50.0, gt=0, le=10_000, description="Hz")
 
 
 class PointMassPlant:
