@@ -115,6 +115,7 @@ class Navigator:
     return_speed_mps: float = 5.0
     setpoint: TargetLocalNed = field(default_factory=lambda: TargetLocalNed(hold=True))
     return_phase: int = 0  # 0 climb, 1 cruise, 2 land
+    home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where RETURN goes
     mode_started_s: float = 0.0
 
     def enter(self, mode: NavMode, state: PlantState, t_s: float) -> None:
@@ -148,19 +149,21 @@ class Navigator:
                 self.return_phase = 1
             else:
                 return TargetLocalNed(position_m=np.array((hx, hy, min(pz, self.return_down_m))))
+        hx, hy, _ = self.home_ned_m
         if self.return_phase == 1:
-            d = math.hypot(px, py)
+            dx, dy = px - hx, py - hy
+            d = math.hypot(dx, dy)
             if d < 1.0:
                 self.return_phase = 2
             else:
                 # a position target that runs toward home at the return speed
                 step = min(d, self.return_speed_mps)
-                tx, ty = px - px / d * step, py - py / d * step
+                tx, ty = px - dx / d * step, py - dy / d * step
                 return TargetLocalNed(
                     position_m=np.array((tx, ty, min(pz, self.return_down_m))),
                 )
         return TargetLocalNed(
-            position_m=np.array((0.0, 0.0, math.nan)),
+            position_m=np.array((hx, hy, math.nan)),
             velocity_mps=np.array((math.nan, math.nan, self.land_speed_mps)),
         )
 
@@ -227,7 +230,9 @@ class Autopilot:
         self.wind = wind
         self.t_s = 0.0
         self.armed = False
-        self.nav = Navigator()
+        p0 = plant.state.position_ned_m
+        # home is where the vehicle boots (on the ground below it when it boots airborne)
+        self.nav = Navigator(home_ned_m=(float(p0[0]), float(p0[1]), 0.0))
         self._out: list[Outgoing] = []
         self.links: dict[int, LinkState] = {}
         self._world_step = world_step
@@ -554,13 +559,17 @@ class Autopilot:
 
     def _home_position(self) -> Any:
         h = self.config.home
+        hx, hy, hz = self.nav.home_ned_m
+        lat, lon, alt = ned_to_global(
+            hx, hy, hz, h.latitude_deg, h.longitude_deg, h.altitude_amsl_m
+        )
         return mav.MAVLink_home_position_message(
-            round(h.latitude_deg * 1e7),
-            round(h.longitude_deg * 1e7),
-            round(h.altitude_amsl_m * 1000),
-            0.0,
-            0.0,
-            0.0,
+            round(lat * 1e7),
+            round(lon * 1e7),
+            round(alt * 1000),
+            hx,
+            hy,
+            hz,
             [1.0, 0.0, 0.0, 0.0],
             0.0,
             0.0,
