@@ -35,7 +35,7 @@ import asyncio
 import enum
 import logging
 from collections import deque
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 from types import TracebackType
 from typing import Any, Self
@@ -219,7 +219,7 @@ class MessageLink:
         self._inbox.clear()
         return out
 
-    def messages(self) -> _MessageIterator:
+    def messages(self) -> AsyncIterator[MavMessage]:
         """``async for msg in link.messages()``: ends when the link closes."""
         return _MessageIterator(self)
 

@@ -291,3 +291,31 @@ def test_open_link_picks_the_transport():
     assert isinstance(open_link("serial:/dev/ttyS0:57600", codec()), SerialLink)
     with pytest.raises(TransportError, match="no transport for tcp"):
         open_link("tcp:127.0.0.1:5760", codec())
+
+
+async def test_interoperates_with_pymavlink_mavutil(monkeypatch):
+    """An independent UDP peer: mavutil's udpout talks to our udpin and gets the reply."""
+    from pymavlink import mavutil
+
+    saved = (mavutil.mavlink, mavutil.current_dialect)
+    monkeypatch.setenv("MAVLINK20", "1")
+    try:
+        async with server() as vehicle:
+            port = vehicle.local_address[1]
+            conn = mavutil.mavlink_connection(
+                f"udpout:127.0.0.1:{port}", source_system=200, dialect="ardupilotmega"
+            )
+            try:
+                conn.mav.heartbeat_send(6, 8, 0, 0, 4)
+                msg = await recv(vehicle)
+                assert (msg.get_type(), msg.get_srcSystem()) == ("HEARTBEAT", 200)
+                assert vehicle.send_nowait(heartbeat(42))
+                reply = await asyncio.to_thread(
+                    conn.recv_match, type="HEARTBEAT", blocking=True, timeout=TIMEOUT_S
+                )
+                assert reply is not None
+                assert (reply.custom_mode, reply.get_srcSystem()) == (42, 1)
+            finally:
+                conn.close()
+    finally:
+        mavutil.mavlink, mavutil.current_dialect = saved

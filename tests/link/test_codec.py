@@ -501,6 +501,25 @@ def test_a_single_bit_error_loses_exactly_that_frame(data):
 # -- signing ------------------------------------------------------------------------------
 
 
+@settings(max_examples=200, derandomize=True)
+@given(st.lists(st.tuples(st.integers(0, 10**6), st.integers(0, 7)), min_size=1, max_size=4))
+def test_corrupted_signed_frames_are_never_delivered_as_signed(flips):
+    clock = Clock()
+    a = codec(system_id=1, component_id=1, signing_key=KEY, timestamp_source=clock)
+    b = codec(signing_key=KEY, timestamp_source=clock)
+    frames = [a.send(m) for m in sample_messages()]
+    buf = bytearray(b"".join(frames))
+    for pos, bit in flips:
+        buf[pos % len(buf)] ^= 1 << bit  # anywhere, the signature block included
+    got = b.receive_data(bytes(buf))
+    sent = set(frames)
+    for msg in got:
+        if msg.get_signed():
+            assert bytes(msg.get_msgbuf()) in sent
+        else:  # only what the unsigned policy admits
+            assert msg.get_type() in {"HEARTBEAT", "RADIO_STATUS"}
+
+
 def signed_pair(**b_kw) -> tuple[MavlinkCodec, MavlinkCodec, Clock]:
     clock = Clock()
     a = codec(system_id=1, component_id=1, signing_key=KEY, timestamp_source=clock)
