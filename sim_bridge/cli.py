@@ -1,26 +1,145 @@
-"""The ``sim-bridge`` command (the MAVLink SITL endpoint comes with its own issue)."""
+"""The ``sim-bridge`` command: the MAVLink SITL on UDP. Parse, load, serve; nothing else.
+
+Exit codes: 0 clean stop (Ctrl-C, SIGTERM, or ``--duration`` reached); 2 bad input.
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import contextlib
+import json
+import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from companion.config import load_toml_model, validate_model
+from companion.errors import ConfigError
+from companion.link.endpoints import Endpoint, EndpointError
 
 __all__ = ["main"]
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="sim-bridge",
-        description="MAVLink SITL for the FPID-APFM companion (not yet on the wire).",
+        description="Quadrotor SITL that speaks MAVLink 2 over UDP like PX4 or ArduPilot.",
     )
-    ap.parse_args(argv)
-    print(
-        "sim-bridge: the MAVLink endpoint is not implemented yet; "
-        "fly scenarios in-process with `companion sim`",
-        file=sys.stderr,
+    ap.add_argument("--config", type=Path, help="TOML file (ServerConfig); flags override it")
+    ap.add_argument("--scenario", default="paper", help="scenario file or name (default paper)")
+    ap.add_argument("--personality", choices=("px4", "ardupilot"))
+    ap.add_argument(
+        "--endpoint",
+        action="append",
+        metavar="URL",
+        help="udpout:HOST:PORT or udpin:HOST:PORT, repeatable; the first is the offboard "
+        "(lockstep) link. Default: udpout:127.0.0.1:14540 and udpout:127.0.0.1:14550",
     )
-    return 2
+    pacing = ap.add_mutually_exclusive_group()
+    pacing.add_argument("--speed", type=float, metavar="FACTOR", help="N times real time")
+    pacing.add_argument(
+        "--lockstep", action="store_true", help="advance only as fast as the companion answers"
+    )
+    ap.add_argument("--duration", type=float, metavar="S", help="stop after S simulated s")
+    ap.add_argument("--mqtt", metavar="URL", help="publish the obstacles on this MQTT broker")
+    ap.add_argument("--signing-key", type=Path, metavar="FILE", help="32-byte key, hex or raw")
+    ap.add_argument("--stats", action="store_true", help="print counters as JSON on exit")
+    return ap
+
+
+def _read_key(path: Path) -> str:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), [f"cannot read the signing key: {exc.strerror}"]) from None
+    text = raw.strip()
+    if len(raw) == 32:
+        return raw.hex()
+    try:
+        key = bytes.fromhex(text.decode())
+    except (UnicodeDecodeError, ValueError):
+        key = b""
+    if len(key) != 32:
+        raise ConfigError(str(path), ["signing key: must be 32 bytes (raw) or 64 hex digits"])
+    return key.hex()
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from sim_bridge.server import ServerConfig  # noqa: PLC0415
+
+    base = load_toml_model(ServerConfig, args.config) if args.config else ServerConfig()
+    data = base.model_dump()
+    if args.endpoint:
+        for e in args.endpoint:
+            try:
+                Endpoint.parse(e)
+            except EndpointError as exc:
+                raise ConfigError("--endpoint", [str(exc)]) from None
+        data["endpoints"] = args.endpoint
+    if args.speed is not None:
+        data["speed"] = args.speed
+        data["lockstep"] = False
+    if args.lockstep:
+        data["lockstep"] = True
+    if args.duration is not None:
+        data["duration_s"] = args.duration
+    if args.personality:
+        data["session"]["personality"] = args.personality
+    if args.signing_key:
+        data["session"]["signing_key_hex"] = _read_key(args.signing_key)
+    return validate_model(ServerConfig, data, "command line")
+
+
+async def _run(args: argparse.Namespace) -> int:
+    from companion.scenario.models import load_scenario  # noqa: PLC0415
+    from sim_bridge.server import serve  # noqa: PLC0415
+
+    scenario = load_scenario(args.scenario)
+    cfg = _config(args)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+
+    def ready(addrs: list[tuple[str, int]]) -> None:
+        shown = ", ".join(
+            f"{e} (local {h}:{p})" for e, (h, p) in zip(cfg.endpoints, addrs, strict=True)
+        )
+        pacing = "lockstep" if cfg.lockstep else f"{cfg.speed:g}x real time"
+        print(
+            f"sim-bridge: {cfg.session.personality} SITL, scenario {scenario.name}, {pacing}; "
+            f"links: {shown}",
+            file=sys.stderr,
+            flush=True,
+        )
+
+    stats = await serve(scenario, cfg, stop=stop, on_ready=ready)
+    if args.stats:
+        print(
+            json.dumps(
+                {
+                    "frames": stats.frames,
+                    "sim_s": round(stats.sim_s, 3),
+                    "wall_s": round(stats.wall_s, 3),
+                    "lockstep_frames": stats.lockstep_frames,
+                    "lockstep_timeouts": stats.lockstep_timeouts,
+                    "links": stats.session,
+                }
+            )
+        )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return asyncio.run(_run(args))
+    except ConfigError as exc:
+        print(f"sim-bridge: {exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

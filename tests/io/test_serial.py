@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import fcntl
 import os
 import struct
 import termios
@@ -216,12 +217,13 @@ async def test_open_errors_are_transport_errors(tmp_path):
             pass
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="TIOCEXCL does not apply to root")
-async def test_exclusive_access(pty):
-    async with link_for(pty):
-        with pytest.raises(TransportError):
-            async with link_for(pty):
-                pass
+async def test_the_port_is_opened_for_exclusive_use(pty):
+    """TIOCEXCL is set on the open device (the kernel enforces it for non-root users)."""
+    tiocgexcl = 0x80045440  # Linux _IOR('T', 0x40, int)
+    async with link_for(pty) as link:
+        fd = link._fd
+        flag = fcntl.ioctl(fd, tiocgexcl, b"\0\0\0\0")
+        assert int.from_bytes(flag, "little") == 1
 
 
 def test_constructor_validates_before_io():

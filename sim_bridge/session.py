@@ -1,0 +1,240 @@
+"""One SITL session (sans-IO): the scenario's world, the vehicle and an autopilot personality
+behind one MAVLink codec per link.
+
+Theory of operation
+-------------------
+``SitlSession`` owns everything that is simulated: the autopilot (:mod:`.autopilot`), the
+quadrotor, the wind and the scenario's moving obstacles. It speaks bytes:
+``receive(link, datagram)`` decodes with that link's codec (bad frames are counted per
+link and dropped) and hands the messages to the autopilot; ``advance(t_s)`` moves
+simulated time; ``outgoing()`` encodes what the autopilot queued into ``(link, frame)``
+pairs. The asyncio server (:mod:`sim_bridge.server`) only moves those bytes between
+sockets and paces time, so a whole session runs in a unit test with no sockets at all.
+
+Lockstep bookkeeping lives here too, because it is about message content, not I/O: the
+session remembers the ``time_boot_ms`` of the last LOCAL_POSITION_NED it sent on the
+lockstep link, and :attr:`lockstep_answered` tells whether a message carrying a
+``time_boot_ms`` at least that large (a SET_POSITION_TARGET_LOCAL_NED, a NAMED_VALUE_FLOAT,
+...) has come back on it. Stamps from the simulated future are not answers.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from pydantic import Field
+
+from companion.config import StrictModel
+from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
+from companion.scenario.models import Scenario
+from companion.scenario.world import World
+from sim_bridge.autopilot.core import Autopilot, Personality, SitlConfig
+from sim_bridge.autopilot.px4 import Px4Personality
+from sim_bridge.vehicle.quadrotor import QuadrotorPlant
+from sim_bridge.wind import build_wind
+
+__all__ = ["LinkCounters", "PersonalityName", "SessionConfig", "SitlSession"]
+
+PersonalityName = Literal["px4", "ardupilot"]
+
+MSG_LOCAL_POSITION_NED = 32
+#: 2015-01-01T00:00:00Z, the MAVLink signing epoch, as a Unix time
+_SIGNING_EPOCH_UNIX = 1420070400.0
+
+
+class SessionConfig(StrictModel):
+    personality: PersonalityName = "px4"
+    sitl: SitlConfig = SitlConfig()
+    start_on_ground: bool = Field(
+        True, description="boot landed below the path start (else airborne at the start)"
+    )
+    signing_key_hex: str | None = Field(
+        None,
+        min_length=64,
+        max_length=64,
+        pattern="^[0-9a-fA-F]{64}$",
+        description="MAVLink 2 signing key, 32 bytes as hex",
+    )
+    signing_epoch_unix_s: float = Field(
+        1.7e9,
+        description="Unix time that simulated t = 0 maps to, for signing timestamps when no "
+        "wall clock is injected (sans-IO use)",
+    )
+
+
+#: extra messages each frame (the world's broadcasts): (link or None for all, message)
+ExtraTelemetry = Callable[[float, "SitlSession"], list[tuple[int | None, Any]]]
+
+
+@dataclass(slots=True)
+class LinkCounters:
+    datagrams: int = 0
+    messages_in: int = 0
+    frames_out: int = 0
+
+
+def _personality(name: PersonalityName) -> Callable[[Autopilot], Personality]:
+    if name == "px4":
+        return Px4Personality
+    module = importlib.import_module("sim_bridge.autopilot.ardupilot")
+    factory: Callable[[Autopilot], Personality] = module.ArduPilotPersonality
+    return factory
+
+
+@dataclass(slots=True)
+class _Lockstep:
+    link: int | None = None
+    sent_ms: int = -1  # time_boot_ms of the last LOCAL_POSITION_NED sent on the link
+    answered_ms: int = -1  # largest time_boot_ms of a setpoint received on it
+    engaged: bool = False  # a stamped setpoint has arrived at least once
+
+
+@dataclass(slots=True)
+class _Links:
+    codecs: dict[int, MavlinkCodec] = field(default_factory=dict)
+    counters: dict[int, LinkCounters] = field(default_factory=dict)
+
+
+class SitlSession:
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: SessionConfig,
+        *,
+        n_links: int,
+        lockstep_link: int | None = None,
+        extra_telemetry: ExtraTelemetry | None = None,
+        signing_clock: Callable[[], float] | None = None,
+    ) -> None:
+        if n_links < 1:
+            raise ValueError("a session needs at least one link")
+        self.scenario = scenario
+        self.config = config
+        x0, y0, z0 = scenario.start_position()
+        p0 = (x0, y0, 0.0) if config.start_on_ground else (x0, y0, z0)
+        self.plant = QuadrotorPlant.from_config(None, initial_position_ned_m=p0, seed=scenario.seed)
+        self.world = World(scenario.obstacles, scenario.workspace)
+        self._extra = extra_telemetry
+        # signing timestamps follow real time when the edge injects a clock (peers compare
+        # them with their own), else the configured epoch plus simulated time
+        self._signing_clock = signing_clock
+        self.autopilot = Autopilot(
+            config.sitl,
+            self.plant,
+            build_wind(scenario.wind, scenario.seed),
+            _personality(config.personality),
+            world_step=self.world.advance_to,
+        )
+        key = bytes.fromhex(config.signing_key_hex) if config.signing_key_hex else None
+        self._links = _Links()
+        for i in range(n_links):
+            self._links.codecs[i] = MavlinkCodec(
+                system_id=config.sitl.system_id,
+                component_id=config.sitl.component_id,
+                signing_key=key,
+                signing_link_id=i,
+                timestamp_source=(self._signing_time if key is not None else None),
+            )
+            self._links.counters[i] = LinkCounters()
+            self.autopilot.link(i)  # every configured link streams telemetry from boot
+        self._lock = _Lockstep(link=lockstep_link)
+
+    # ------------------------------------------------------------------ API
+    @property
+    def t_s(self) -> float:
+        return self.autopilot.t_s
+
+    def codec(self, link: int) -> MavlinkCodec:
+        return self._links.codecs[link]
+
+    def counters(self, link: int) -> LinkCounters:
+        return self._links.counters[link]
+
+    def receive(self, link: int, datagram: bytes) -> int:
+        """Decode one datagram from ``link``; returns how many messages it carried."""
+        c = self._links.counters[link]
+        c.datagrams += 1
+        msgs = self._links.codecs[link].receive_datagram(datagram)
+        c.messages_in += len(msgs)
+        for m in msgs:
+            self.receive_message(link, m)
+        return len(msgs)
+
+    def receive_message(self, link: int, msg: Any) -> None:
+        """A message already decoded by this link's codec (the transport's inbox)."""
+        if link == self._lock.link:
+            stamp = getattr(msg, "time_boot_ms", None)
+            if isinstance(stamp, int) and stamp <= self.autopilot.time_boot_ms:
+                self._lock.answered_ms = max(self._lock.answered_ms, stamp)
+                if stamp >= self._lock.sent_ms >= 0:
+                    self._lock.engaged = True
+        self.autopilot.receive(link, msg)
+
+    def advance(self, t_s: float) -> None:
+        self.autopilot.advance(t_s)
+
+    def outgoing_messages(self) -> list[tuple[int, Any]]:
+        """What the autopilot (and the world's broadcasts) queued, as (link, message)."""
+        ap = self.autopilot
+        pairs = ap.drain()
+        if self._extra is not None:
+            for link, msg in self._extra(ap.t_s, self):
+                if link is None:
+                    pairs.extend((lk, msg) for lk in self._links.codecs)
+                else:
+                    pairs.append((link, msg))
+        lock = self._lock
+        out: list[tuple[int, Any]] = []
+        for link, msg in pairs:
+            if link not in self._links.codecs:
+                continue
+            out.append((link, msg))
+            self._links.counters[link].frames_out += 1
+            if link == lock.link and msg.get_msgId() == MSG_LOCAL_POSITION_NED:
+                lock.sent_ms = int(msg.time_boot_ms)
+        return out
+
+    def outgoing(self) -> list[tuple[int, bytes]]:
+        """:meth:`outgoing_messages` encoded by each link's codec: (link, frame)."""
+        return [(lk, self._links.codecs[lk].send(m)) for lk, m in self.outgoing_messages()]
+
+    @property
+    def lockstep_engaged(self) -> bool:
+        """A lockstep peer has answered a position with a stamped setpoint at least once."""
+        return self._lock.engaged
+
+    def engage_lockstep(self) -> None:
+        """Wait for answers from the first frame on (the peer listens before we start)."""
+        self._lock.engaged = True
+
+    def disengage_lockstep(self) -> None:
+        """The peer fell silent: pace by the clock until a stamped answer comes back."""
+        self._lock.engaged = False
+
+    @property
+    def lockstep_answered(self) -> bool:
+        """The last position sent on the lockstep link has been answered (or none was sent)."""
+        lock = self._lock
+        return lock.sent_ms < 0 or lock.answered_ms >= lock.sent_ms
+
+    def _signing_time(self) -> int:
+        if self._signing_clock is not None:
+            unix = self._signing_clock()
+        else:
+            unix = self.config.signing_epoch_unix_s + self.autopilot.t_s
+        return signing_timestamp_from_unix(max(unix, _SIGNING_EPOCH_UNIX))
+
+    def stats(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"t_s": round(self.t_s, 3)}
+        for i, codec in self._links.codecs.items():
+            c = self._links.counters[i]
+            out[f"link{i}"] = {
+                "datagrams": c.datagrams,
+                "messages_in": c.messages_in,
+                "frames_out": c.frames_out,
+                "rx": codec.stats.as_dict(),
+            }
+        return out

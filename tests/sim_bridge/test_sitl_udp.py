@@ -1,0 +1,344 @@
+"""sim-bridge over real loopback UDP: a pymavlink-style client flies the PX4 personality,
+garbage is counted and dropped, lockstep is bit-identical, signing rejects the unsigned,
+and the command stops cleanly on SIGTERM."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from contextlib import suppress
+from pathlib import Path
+
+import pytest
+
+from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
+from companion.scenario.models import load_scenario
+from sim_bridge.lockstep_client import LockstepClient
+from sim_bridge.server import ServerConfig, serve
+
+SCENARIO = load_scenario("paper")
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class Client:
+    """A blocking UDP MAVLink peer (udpin on a free loopback port), as a GCS or companion."""
+
+    def __init__(self, codec: MavlinkCodec | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.05)
+        self.port = self.sock.getsockname()[1]
+        self.codec = codec if codec is not None else MavlinkCodec(system_id=255, component_id=190)
+        self.peer: tuple[str, int] | None = None
+        self.inbox: list = []
+
+    def pump(self, seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                data, self.peer = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            self.inbox.extend(self.codec.receive_datagram(data))
+
+    def wait_for(self, name: str, timeout: float = 5.0, pred=lambda m: True):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for i, m in enumerate(self.inbox):
+                if m.get_type() == name and pred(m):
+                    del self.inbox[: i + 1]
+                    return m
+            self.inbox.clear()
+            self.pump(0.05)
+        raise AssertionError(f"no {name} within {timeout} s")
+
+    def send(self, name: str, **fields) -> None:
+        assert self.peer is not None
+        self.sock.sendto(self.codec.encode(name, **fields), self.peer)
+
+    def command(self, cmd: int, *params: float) -> list[int]:
+        p = [*params, *([0.0] * (7 - len(params)))]
+        self.send(
+            "COMMAND_LONG",
+            target_system=1,
+            target_component=1,
+            command=cmd,
+            confirmation=0,
+            param1=p[0],
+            param2=p[1],
+            param3=p[2],
+            param4=p[3],
+            param5=p[4],
+            param6=p[5],
+            param7=p[6],
+        )
+        results = [self.wait_for("COMMAND_ACK", pred=lambda m: m.command == cmd).result]
+        with suppress(AssertionError):  # PX4 answers DO_SET_MODE twice
+            if cmd == 176:
+                results.append(self.wait_for("COMMAND_ACK", 1.0, lambda m: m.command == cmd).result)
+        return results
+
+
+def run_server(cfg: ServerConfig, stop: threading.Event, out: dict) -> threading.Thread:
+    async def main() -> None:
+        ev = asyncio.Event()
+
+        async def watch() -> None:
+            while not stop.is_set():  # noqa: ASYNC110 (bridges a threading.Event)
+                await asyncio.sleep(0.02)
+            ev.set()
+
+        task = asyncio.create_task(watch())
+        out["stats"] = await serve(SCENARIO, cfg, stop=ev, on_ready=lambda a: out.update(addrs=a))
+        task.cancel()
+
+    th = threading.Thread(target=asyncio.run, args=(main(),), daemon=True)
+    th.start()
+    return th
+
+
+@pytest.fixture
+def px4_server():
+    client = Client()
+    cfg = ServerConfig(endpoints=[f"udpout:127.0.0.1:{client.port}"], speed=5.0)
+    stop = threading.Event()
+    out: dict = {}
+    th = run_server(cfg, stop, out)
+    yield client, out
+    stop.set()
+    th.join(10)
+    assert not th.is_alive()
+
+
+def test_pymavlink_client_flies_the_px4_personality(px4_server):
+    c, _out = px4_server
+    hb = c.wait_for("HEARTBEAT")
+    assert (hb.autopilot, hb.base_mode, hb.custom_mode) == (12, 29, 3 << 16)
+    c.send(
+        "HEARTBEAT",
+        type=6,
+        autopilot=8,
+        base_mode=0,
+        custom_mode=0,
+        system_status=0,
+        mavlink_version=3,
+    )
+    assert c.command(511, 32, 20_000) == [0]
+    c.wait_for("HEARTBEAT")
+    c.pump(1.2)  # 5x real time: past the 4 s pre-arm delay
+    assert c.command(400, 1, math.nan) == [0]
+    assert c.command(22, *([math.nan] * 7)) == [0]
+    c.wait_for("LOCAL_POSITION_NED", 10, lambda m: m.z < -2.2)
+    for _ in range(10):
+        c.send(
+            "SET_POSITION_TARGET_LOCAL_NED",
+            time_boot_ms=0,
+            target_system=1,
+            target_component=1,
+            coordinate_frame=1,
+            type_mask=0xDC7,
+            x=0.0,
+            y=0.0,
+            z=0.0,
+            vx=2.0,
+            vy=0.0,
+            vz=0.0,
+            afx=0.0,
+            afy=0.0,
+            afz=0.0,
+            yaw=0.0,
+            yaw_rate=0.0,
+        )
+        c.pump(0.01)
+    assert c.command(176, 1, 6) == [0, 0]
+    t_end = time.monotonic() + 2.0
+    while time.monotonic() < t_end:
+        c.send(
+            "SET_POSITION_TARGET_LOCAL_NED",
+            time_boot_ms=0,
+            target_system=1,
+            target_component=1,
+            coordinate_frame=1,
+            type_mask=0xDC7,
+            x=0.0,
+            y=0.0,
+            z=0.0,
+            vx=2.0,
+            vy=0.0,
+            vz=0.0,
+            afx=0.0,
+            afy=0.0,
+            afz=0.0,
+            yaw=0.0,
+            yaw_rate=0.0,
+        )
+        c.pump(0.02)
+    c.inbox.clear()
+    lp = c.wait_for("LOCAL_POSITION_NED")
+    assert lp.vx == pytest.approx(2.0, abs=0.3)
+    hb = c.wait_for("HEARTBEAT")
+    assert hb.custom_mode == 6 << 16
+    assert hb.base_mode == 157
+
+
+def test_garbage_datagrams_are_counted_and_dropped(px4_server):
+    c, _out = px4_server
+    c.wait_for("HEARTBEAT")
+    rng = __import__("random").Random(1)
+    good = c.codec.encode(
+        "HEARTBEAT",
+        type=6,
+        autopilot=8,
+        base_mode=0,
+        custom_mode=0,
+        system_status=0,
+        mavlink_version=3,
+    )
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    for k in range(300):
+        kind = k % 3
+        if kind == 0:
+            data = bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300)))
+        elif kind == 1:
+            data = good[: rng.randrange(1, len(good))]
+        else:
+            data = bytes(bad_crc)
+        c.sock.sendto(data, c.peer)
+    c.send(
+        "HEARTBEAT",
+        type=6,
+        autopilot=8,
+        base_mode=0,
+        custom_mode=0,
+        system_status=0,
+        mavlink_version=3,
+    )
+    # the simulation keeps its rate: 1 s of wall at 5x brings about 5 heartbeats
+    c.inbox.clear()
+    t0 = time.monotonic()
+    c.pump(1.0)
+    n = sum(1 for m in c.inbox if m.get_type() == "HEARTBEAT")
+    assert 4 <= n <= 6, (n, time.monotonic() - t0)
+
+
+def _lockstep_run(seconds: float) -> tuple[list[bytes], dict]:
+    client = LockstepClient(rate_hz=50, velocity_ned_mps=(0.0, 0.0, 0.0), record=True)
+    cfg = ServerConfig(
+        endpoints=[f"udpout:127.0.0.1:{client.port}"], lockstep=True, duration_s=seconds
+    )
+    stop = threading.Event()
+    out: dict = {}
+    th = run_server(cfg, stop, out)
+    res = client.run(int(seconds * 1000))
+    th.join(20)
+    client.close()
+    return res.received, out
+
+
+def test_lockstep_gives_bit_identical_telemetry():
+    a, out_a = _lockstep_run(6.0)
+    b, _out_b = _lockstep_run(6.0)
+    assert out_a["stats"].lockstep_timeouts == 0
+    assert out_a["stats"].lockstep_frames == out_a["stats"].frames > 0
+    assert len(a) > 300
+    assert a == b
+
+
+def test_signing_rejects_unsigned_commands_and_counts_them():
+    key = bytes(range(32))
+    signed = MavlinkCodec(
+        system_id=255,
+        component_id=190,
+        signing_key=key,
+        timestamp_source=lambda: signing_timestamp_from_unix(time.time()),
+    )
+    c_signed = Client(signed)
+    c_plain = Client()
+    cfg = ServerConfig(
+        endpoints=[f"udpout:127.0.0.1:{c_signed.port}", f"udpout:127.0.0.1:{c_plain.port}"],
+        speed=5.0,
+        session={"signing_key_hex": key.hex()},
+    )
+    stop = threading.Event()
+    out: dict = {}
+    th = run_server(cfg, stop, out)
+    try:
+        assert c_signed.wait_for("HEARTBEAT").get_signed()
+        c_plain.wait_for("HEARTBEAT")
+        c_plain.send(
+            "COMMAND_LONG",
+            target_system=1,
+            target_component=1,
+            command=511,
+            confirmation=0,
+            param1=32.0,
+            param2=20_000.0,
+            param3=0.0,
+            param4=0.0,
+            param5=0.0,
+            param6=0.0,
+            param7=0.0,
+        )
+        with pytest.raises(AssertionError):
+            c_plain.wait_for("COMMAND_ACK", 1.0)
+        assert c_signed.command(511, 32, 20_000) == [0]
+    finally:
+        stop.set()
+        th.join(10)
+    links = out["stats"].session
+    assert links["link1"]["rx"]["unsigned_rejected"] >= 1
+    assert links["link0"]["rx"]["unsigned_rejected"] == 0
+
+
+def test_cli_stops_cleanly_on_sigterm(tmp_path):
+    c = Client()
+    env = dict(os.environ)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge.cli",
+            "--endpoint",
+            f"udpout:127.0.0.1:{c.port}",
+            "--speed",
+            "5",
+            "--stats",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=ROOT,
+    )
+    try:
+        c.wait_for("HEARTBEAT", 10)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    stats = json.loads(out)
+    assert stats["frames"] > 0
+    assert b"Traceback" not in err
+
+
+def test_cli_bad_endpoint_exit_2():
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim_bridge.cli", "--endpoint", "udpout:127.0.0.1:99999"],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=30,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert "port" in proc.stderr
