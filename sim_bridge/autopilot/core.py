@@ -11,7 +11,7 @@ An :class:`Autopilot` is driven from outside by two calls and read by one:
   mode logic and failsafes, and every message due on each link's schedule is queued;
 * ``drain()`` - the queued messages as ``(link, msg)`` pairs in order, ready for the codec:
   a message for every link is expanded to each known link, and a STATUSTEXT goes only to
-  links that have sent a GCS heartbeat.
+  links that have sent a GCS heartbeat (unless the personality says every link).
 
 Nothing here reads a clock or touches a socket, so the same object runs in real time
 behind UDP, as fast as possible, in lockstep, and inside unit tests with no I/O at all.
@@ -25,7 +25,8 @@ flight controller's target (hold, takeoff, land, return, setpoint), and the tele
 messages built from the vehicle's true state.
 
 Rules this file keeps: messages addressed to another system are ignored; STATUSTEXT goes
-only to links that have sent a GCS heartbeat (as PX4 does); every COMMAND_LONG is
+only to links that have sent a GCS heartbeat (as PX4 does; ArduPilot's personality sends it
+to every link); every COMMAND_LONG is
 answered (the personality decides how); the vehicle is integrated only in ``advance``.
 """
 
@@ -173,6 +174,9 @@ class Personality:
 
     name = "base"
     autopilot_type = mav.MAV_AUTOPILOT_GENERIC
+    # STATUSTEXT only to links that have sent a GCS heartbeat (PX4); False: every link
+    # (ArduPilot sends to every active channel)
+    statustext_gcs_only = True
 
     def __init__(self, ap: Autopilot) -> None:
         self.ap = ap
@@ -203,6 +207,17 @@ class Personality:
 
     def telemetry_allowed(self, msg_id: int) -> bool:  # noqa: ARG002
         return True
+
+    def handle_message(self, link: int, msg: Any) -> None:
+        """Every message addressed to this system, before the core handles it.
+
+        For what the core does not know (SET_MODE, REQUEST_DATA_STREAM) or only counts
+        (a GCS heartbeat feeding a failsafe). The default ignores it.
+        """
+
+    def telemetry_builders(self) -> dict[int, Callable[[], Any | None]]:
+        """Message id -> builder, added to (or replacing) the core's builders."""
+        return {}
 
 
 @dataclass(slots=True)
@@ -274,7 +289,7 @@ class Autopilot:
         self._out.append(Outgoing(msg, link))
 
     def statustext(self, severity: int, text: str) -> None:
-        """A STATUSTEXT to every link that has shown a GCS heartbeat.
+        """A STATUSTEXT to every link that has shown a GCS heartbeat (or to every link).
 
         Longer than the 50-character field, the text goes in chunks sharing a non-zero id
         (MAVLink's STATUSTEXT chunking, as PX4 sends it).
@@ -288,7 +303,11 @@ class Autopilot:
             msg_id = self._statustext_id
         for seq, chunk in enumerate(chunks):
             self._out.append(
-                Outgoing(mav.MAVLink_statustext_message(severity, chunk, msg_id, seq), None, True)
+                Outgoing(
+                    mav.MAVLink_statustext_message(severity, chunk, msg_id, seq),
+                    None,
+                    self.personality.statustext_gcs_only,
+                )
             )
 
     def ack(self, link: int, msg: Any, result: int, *, progress: int = 0) -> None:
@@ -307,6 +326,7 @@ class Autopilot:
         target_sys = getattr(msg, "target_system", None)
         if target_sys not in (None, 0, self.config.system_id):
             return
+        self.personality.handle_message(link, msg)
         if name == "HEARTBEAT":
             if msg.type in GCS_TYPES:
                 ls.gcs = True
@@ -407,7 +427,7 @@ class Autopilot:
             return True
         if cmd == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self.ack(link, msg, MAV_RESULT_ACCEPTED)
-            self.send(self.autopilot_version(), link)
+            self.send(self._builders[mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION](), link)
             return True
         return False
 
@@ -472,7 +492,7 @@ class Autopilot:
         return roll, pitch, yaw
 
     def _telemetry_builders(self) -> dict[int, Callable[[], Any | None]]:
-        return {
+        builders: dict[int, Callable[[], Any | None]] = {
             mav.MAVLINK_MSG_ID_HEARTBEAT: self.personality.heartbeat,
             mav.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             mav.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
@@ -492,6 +512,8 @@ class Autopilot:
             mav.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
             mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
         }
+        builders.update(self.personality.telemetry_builders())
+        return builders
 
     def battery(self) -> tuple[float, float, int]:
         """(voltage V, current A, remaining %): from the plant when it models a battery."""
