@@ -6,6 +6,12 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
 tools/bootstrap.sh dev plot
+# MAVProxy for the interoperability test, headless: its full install pulls in about 1.1 GB
+# (opencv, vtk, wx); without its dependencies it runs beside pymavlink and pyserial.
+if [ ! -x .venv/bin/mavproxy.py ]; then
+    .venv/bin/python -m pip install --quiet --no-deps "MAVProxy==1.8.75" "pyserial==3.5" \
+        2> >(grep -v '^WARNING: Location' >&2)
+fi
 # Mosquitto: the MQTT tests start their own broker on a free port from this binary.
 if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
     echo "installing mosquitto (apt-get)" >&2

@@ -534,9 +534,11 @@ class Autopilot:
             | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
             | mav.MAV_SYS_STATUS_SENSOR_GPS
         )
+        # a geofence that is not present reports healthy (not breached), as autopilots do
+        health = sensors | mav.MAV_SYS_STATUS_GEOFENCE
         v, i, rem = self.battery()
         return mav.MAVLink_sys_status_message(
-            sensors, sensors, sensors, 200, int(v * 1000), int(i * 100), rem, 0, 0, 0, 0, 0, 0
+            sensors, sensors, health, 200, int(v * 1000), int(i * 100), rem, 0, 0, 0, 0, 0, 0
         )
 
     def _attitude(self) -> Any:
