@@ -126,8 +126,11 @@ async def serve(
                     answer.set()
 
         def flush() -> None:
+            per_link: dict[int, list[Any]] = {}
             for i, msg in sess.outgoing_messages():
-                links[i].send_nowait(msg)
+                per_link.setdefault(i, []).append(msg)
+            for i, msgs in per_link.items():
+                links[i].send_batch_nowait(msgs)
 
         async def pace() -> None:
             loop = asyncio.get_running_loop()
@@ -165,7 +168,8 @@ async def serve(
                     sess.advance(sess.t_s + config.frame_s)
                     stats.frames += 1
                     flush()
-                    await asyncio.sleep(0)  # let the receive tasks run
+                    if not (config.lockstep and sess.lockstep_engaged):
+                        await asyncio.sleep(0)  # let the receive tasks run
             finally:
                 stats.wall_s = time.perf_counter() - t0
                 stats.sim_s = sess.t_s
@@ -195,5 +199,6 @@ async def _wait_answer(sess: SitlSession, answer: asyncio.Event, timeout_s: floa
         if remaining <= 0:
             return False
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(answer.wait(), remaining)
+            async with asyncio.timeout(remaining):  # cheaper than wait_for: no extra task
+                await answer.wait()
     return True

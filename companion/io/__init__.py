@@ -266,6 +266,39 @@ class MessageLink:
             return False
         return self._transmit(self.codec.send(msg))
 
+    def send_batch_nowait(self, msgs: list[MavMessage], max_write: int = 1400) -> int:
+        """Encode ``msgs`` and hand them to the OS in as few writes as fit ``max_write``
+        bytes each (several frames per UDP datagram, as PX4 sends them); returns how many
+        frames went out. Each frame is still counted and shown to the raw hook on its own.
+        """
+        if self._state is not _State.OPEN:
+            raise LinkClosedError(self.name, self._error)
+        if not msgs:
+            return 0
+        if not self._can_send():
+            self.stats.tx_dropped += len(msgs)
+            return 0
+        frames = [self.codec.send(m) for m in msgs]
+        sent = 0
+        chunk: list[bytes] = []
+        size = 0
+        for frame in [*frames, b""]:
+            if chunk and (not frame or size + len(frame) > max_write):
+                if self._write(b"".join(chunk)):
+                    sent += len(chunk)
+                    for f in chunk:
+                        self.stats.tx_frames += 1
+                        self.stats.tx_bytes += len(f)
+                        if self.raw_hook is not None:
+                            self.raw_hook(Direction.OUT, f)
+                else:
+                    self.stats.tx_dropped += len(chunk)
+                chunk, size = [], 0
+            if frame:
+                chunk.append(frame)
+                size += len(frame)
+        return sent
+
     async def send(self, msg: MavMessage) -> bool:
         """Wait until the OS accepts more data, then :meth:`send_nowait`."""
         await self._writable()

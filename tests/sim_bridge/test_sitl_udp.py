@@ -249,7 +249,7 @@ def test_lockstep_gives_bit_identical_telemetry():
     b, _out_b = _lockstep_run(6.0)
     assert out_a["stats"].lockstep_timeouts == 0
     assert out_a["stats"].lockstep_frames == out_a["stats"].frames > 0
-    assert len(a) > 300
+    assert len(a) >= 290  # one datagram per 20 ms frame, several frames in each
     assert a == b
 
 
