@@ -31,6 +31,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "sim_realtime_factor": (">=", 400.0),
     "physics_steps_per_s": (">=", 40_000.0),
     "sim_quadrotor_realtime_factor": (">=", 100.0),
+    "sitl_lockstep_realtime_factor": (">=", 80.0),
 }
 
 
@@ -122,8 +123,51 @@ def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[
         out["sim_quadrotor_realtime_factor"] = _realtime_factor(
             lambda: run_scenario(short, plant="quadrotor").metrics, reps
         )
+    out["sitl_lockstep_realtime_factor"] = bench_sitl_lockstep(20.0 if quick else 800.0)
     out["machine"] = machine_info()
     return out
+
+
+def bench_sitl_lockstep(sim_seconds: float, scenario: str = "paper") -> float:
+    """The paper scenario flown in lockstep over loopback UDP by a minimal pymavlink peer.
+
+    sim-bridge runs as its own process (as it would beside a companion); this process is
+    the peer: it answers every LOCAL_POSITION_NED (asked for at 50 Hz) with a velocity
+    setpoint stamped with its time_boot_ms. Simulated seconds per wall second, measured
+    from sim-bridge's start to the last answer (process start-up included).
+    """
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+
+    from sim_bridge.lockstep_client import LockstepClient  # noqa: PLC0415
+
+    client = LockstepClient(rate_hz=50.0, timeout_s=30.0)
+    try:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(  # noqa: S603 - our own interpreter and module
+            [
+                sys.executable,
+                "-m",
+                "sim_bridge.cli",
+                "--scenario",
+                scenario,
+                "--lockstep",
+                "--duration",
+                str(sim_seconds),
+                "--endpoint",
+                f"udpout:127.0.0.1:{client.port}",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        res = client.run(round(sim_seconds * 1000))
+        wall = time.perf_counter() - t0
+        proc.wait(timeout=30)
+    finally:
+        client.close()
+    if res.last_time_boot_ms <= 0:
+        return 0.0
+    return round(res.last_time_boot_ms / 1000.0 / wall, 1)
 
 
 def _lookup(results: dict[str, Any], dotted: str) -> Any:

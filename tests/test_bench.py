@@ -26,6 +26,9 @@ def test_bench_quick_json_has_every_key(capsys):
     for v in r["planner_step_us"].values():
         assert 0 < v["p50"] <= v["p99"]
     assert r["sim_realtime_factor"] > 0
+    assert r["physics_steps_per_s"] > 0
+    assert r["sim_quadrotor_realtime_factor"] > 0
+    assert r["sitl_lockstep_realtime_factor"] > 0  # the lockstep peer flew to the end
     assert r["machine"]["cpus"] >= 1
 
 

@@ -243,7 +243,7 @@ class Autopilot:
         self.config = config
         self.plant = plant
         self.wind = wind
-        self.t_s = 0.0
+        self._t_us = 0  # simulated time as whole microseconds: no drift over long runs
         self.armed = False
         p0 = plant.state.position_ned_m
         # home is where the vehicle boots (on the ground below it when it boots airborne)
@@ -260,8 +260,13 @@ class Autopilot:
 
     # ------------------------------------------------------------------ API
     @property
+    def t_s(self) -> float:
+        """Simulated seconds since boot."""
+        return self._t_us * 1e-6
+
+    @property
     def time_boot_ms(self) -> int:
-        return int(self.t_s * 1000.0 + 1e-6)
+        return self._t_us // 1000
 
     @property
     def state(self) -> PlantState:
@@ -368,20 +373,21 @@ class Autopilot:
 
     def advance(self, t_s: float) -> None:
         """Integrate to ``t_s`` in ticks of ``tick_s`` (the last tick may be shorter)."""
-        tick = self.config.tick_s
-        while self.t_s < t_s - 1e-12:
-            dt = min(tick, t_s - self.t_s)
-            self._tick(dt)
+        tick_us = max(1, round(self.config.tick_s * 1e6))
+        target_us = round(t_s * 1e6)
+        while self._t_us < target_us:
+            self._tick(min(tick_us, target_us - self._t_us))
 
     # ------------------------------------------------------------- internals
-    def _tick(self, dt: float) -> None:
+    def _tick(self, dt_us: int) -> None:
+        dt = dt_us * 1e-6
         self.personality.update(self.t_s)
         st = self.plant.state
         motors = getattr(self.plant, "set_motors_enabled", None)
         if motors is not None:
             motors(self.armed)
         self.plant.step(self.nav.target(st), dt, self.wind)
-        self.t_s += dt
+        self._t_us += dt_us
         if self._world_step is not None:
             self._world_step(self.t_s)
         self._emit_due()

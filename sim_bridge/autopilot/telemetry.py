@@ -63,6 +63,7 @@ class Schedule:
         for msg_id, s in self._streams.items():
             if now_s + 1e-9 >= s.next_due_s:
                 out.append(msg_id)
-                periods = math.floor((now_s - s.next_due_s) / s.interval_s + 1e-9) + 1
+                # at least one period, even when now is a hair before next_due (tolerance)
+                periods = max(1, math.floor((now_s - s.next_due_s) / s.interval_s + 1e-9) + 1)
                 s.next_due_s += periods * s.interval_s
         return out
