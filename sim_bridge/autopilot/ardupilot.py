@@ -492,7 +492,7 @@ class ArduPilotPersonality(Personality):
 
     def __init__(self, ap: Autopilot) -> None:
         super().__init__(ap)
-        self.mode: int = CopterMode.STABILIZE
+        self.mode = int(CopterMode.STABILIZE)
         self.land_complete = True
         self.ekf_ready = False
         self.guided = GuidedTarget()
@@ -540,7 +540,7 @@ class ArduPilotPersonality(Personality):
             mav.MAV_TYPE_QUADROTOR,
             mav.MAV_AUTOPILOT_ARDUPILOTMEGA,
             copter_base_mode(self.mode, ap.armed),
-            self.mode,
+            int(self.mode),
             status,
             3,
         )
@@ -606,7 +606,7 @@ class ArduPilotPersonality(Personality):
             return self._mode_change_failed(spec, "requires position")
         if checks and spec.needs_mission:  # the SITL's mission is always empty
             return self._mode_change_failed(spec, "initialisation failed")
-        self.mode = number
+        self.mode = int(number)
         self.takeoff_down_m = None  # exit_mode: takeoff_stop()
         self._land_pause_until_s = -math.inf
         if number == CopterMode.GUIDED:
