@@ -55,13 +55,7 @@ import enum
 from typing import Annotated, Final, Literal, Self
 
 import numpy as np
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    ValidationError,
-    model_validator,
-)
+from pydantic import BaseModel, ConfigDict, Field, Strict, ValidationError, model_validator
 
 from companion.errors import CompanionError
 from companion.geo import global_to_ned
@@ -127,24 +121,27 @@ class PayloadError(ObstacleFeedError):
         super().__init__(f"{kind.value}: {reason}")
 
 
-_STRICT = ConfigDict(
-    extra="forbid", frozen=True, strict=True, allow_inf_nan=False, validate_default=True
-)
+# Scalars are strict (no "1.5" for a number, no true for an integer, no 1.5 for an integer;
+# an integer is a valid float); containers are not, so Python callers may pass lists.
+_CONFIG = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, validate_default=True)
 
-Coord = Annotated[float, Field(ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
-Speed = Annotated[float, Field(ge=-MAX_ABS_SPEED_MPS, le=MAX_ABS_SPEED_MPS)]
-Latitude = Annotated[float, Field(ge=-90.0, le=90.0)]
-Longitude = Annotated[float, Field(ge=-180.0, le=180.0)]
-AltitudeAmsl = Annotated[float, Field(ge=-1.0e3, le=1.0e5)]
+Num = Annotated[float, Strict()]
+Coord = Annotated[float, Strict(), Field(ge=-MAX_ABS_POSITION_M, le=MAX_ABS_POSITION_M)]
+Speed = Annotated[float, Strict(), Field(ge=-MAX_ABS_SPEED_MPS, le=MAX_ABS_SPEED_MPS)]
+Latitude = Annotated[float, Strict(), Field(ge=-90.0, le=90.0)]
+Longitude = Annotated[float, Strict(), Field(ge=-180.0, le=180.0)]
+AltitudeAmsl = Annotated[float, Strict(), Field(ge=-1.0e3, le=1.0e5)]
 ObstacleId = Annotated[
-    str, Field(min_length=1, max_length=MAX_ID_CHARS, pattern=r"^[^\x00-\x1f\x7f-\x9f]+$")
+    str,
+    Strict(),
+    Field(min_length=1, max_length=MAX_ID_CHARS, pattern=r"^[^\x00-\x1f\x7f-\x9f]+$"),
 ]
 
 
 class FeedObstacle(BaseModel):
     """One obstacle of a feed: a vertical capsule (see the module notes)."""
 
-    model_config = _STRICT
+    model_config = _CONFIG
 
     id: ObstacleId
     position_ned_m: tuple[Coord, Coord, Coord] | None = Field(
@@ -156,11 +153,11 @@ class FeedObstacle(BaseModel):
     velocity_ned_mps: tuple[Speed, Speed, Speed] = Field(
         (0.0, 0.0, 0.0), description="m/s north, east, down"
     )
-    radius_m: float = Field(gt=0.0, le=MAX_RADIUS_M, description="m")
-    half_height_m: float = Field(
+    radius_m: Num = Field(gt=0.0, le=MAX_RADIUS_M, description="m")
+    half_height_m: Num = Field(
         0.0, ge=0.0, le=MAX_HALF_HEIGHT_M, description="vertical half extent of the axis, m"
     )
-    ttl_s: float | None = Field(
+    ttl_s: Num | None = Field(
         None, gt=0.0, le=MAX_TTL_S, description="keep this long after receipt, s"
     )
 
@@ -174,12 +171,16 @@ class FeedObstacle(BaseModel):
 class ObstacleFeed(BaseModel):
     """One message of the obstacle feed: a whole snapshot (see the module notes)."""
 
-    model_config = ConfigDict(**_STRICT, populate_by_name=True)
+    model_config = ConfigDict(**_CONFIG, populate_by_name=True)
 
     schema_: Literal["fpid-apfm/obstacles"] = Field(alias="schema", description="format name")
-    version: Literal[1] = Field(description="format version")
-    seq: int = Field(ge=0, le=MAX_SEQ, description="message counter of the source")
-    t_s: float = Field(ge=0.0, le=MAX_TIME_S, description="source time of the snapshot, s")
+    version: Annotated[int, Strict()] = Field(
+        ge=SCHEMA_VERSION, le=SCHEMA_VERSION, description="format version"
+    )
+    seq: Annotated[int, Strict()] = Field(
+        ge=0, le=MAX_SEQ, description="message counter of the source"
+    )
+    t_s: Num = Field(ge=0.0, le=MAX_TIME_S, description="source time of the snapshot, s")
     frame: Literal["LOCAL_NED", "WGS84"] = "LOCAL_NED"
     source: ObstacleId | None = Field(None, description="who published it")
     obstacles: tuple[FeedObstacle, ...] = Field(max_length=MAX_OBSTACLES)

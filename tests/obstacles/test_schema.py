@@ -157,6 +157,8 @@ def test_malformed_payloads_are_refused_with_their_kind(payload, kind):
         ({"schema": "other/obstacles"}, "schema = 'other/obstacles'"),
         ({"version": 2}, "version = 2"),
         ({"version": "1"}, "version = '1'"),
+        ({"version": True}, "version = True"),
+        ({"version": 1.0}, "version = 1.0"),
     ],
 )
 def test_another_format_or_version_is_the_wrong_schema(change, needle):
@@ -342,6 +344,16 @@ def test_a_feed_too_large_to_encode_raises_too_large():
     with pytest.raises(PayloadError) as info:
         encode_payload(feed)
     assert info.value.kind is PayloadProblem.TOO_LARGE
+
+
+def test_python_callers_may_pass_lists_but_scalars_stay_strict():
+    d = header(obstacles=[obstacle(velocity_ned_mps=[1, 2, 3])])
+    feed = ObstacleFeed.model_validate(d)
+    assert feed.obstacles[0].velocity_ned_mps == (1.0, 2.0, 3.0)
+    with pytest.raises(ValueError, match="valid number"):
+        ObstacleFeed.model_validate(header(t_s="1.5"))
+    with pytest.raises(ValueError, match="valid integer"):
+        ObstacleFeed.model_validate(header(seq=True))
 
 
 def test_models_are_frozen_and_forbid_extra_fields_from_python_too():
