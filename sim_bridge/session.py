@@ -20,7 +20,6 @@ lockstep link, and :attr:`lockstep_answered` tells whether a message carrying a
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -31,6 +30,7 @@ from companion.config import StrictModel
 from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
 from companion.scenario.models import Scenario
 from companion.scenario.world import World
+from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
 from sim_bridge.autopilot.core import Autopilot, Personality, SitlConfig
 from sim_bridge.autopilot.px4 import Px4Personality
 from sim_bridge.vehicle.quadrotor import QuadrotorPlant
@@ -79,9 +79,7 @@ class LinkCounters:
 def _personality(name: PersonalityName) -> Callable[[Autopilot], Personality]:
     if name == "px4":
         return Px4Personality
-    module = importlib.import_module("sim_bridge.autopilot.ardupilot")
-    factory: Callable[[Autopilot], Personality] = module.ArduPilotPersonality
-    return factory
+    return ArduPilotPersonality
 
 
 @dataclass(slots=True)

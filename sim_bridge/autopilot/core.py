@@ -383,10 +383,13 @@ class Autopilot:
         dt = dt_us * 1e-6
         self.personality.update(self.t_s)
         st = self.plant.state
+        target = self.nav.target(st)
         motors = getattr(self.plant, "set_motors_enabled", None)
         if motors is not None:
-            motors(self.armed)
-        self.plant.step(self.nav.target(st), dt, self.wind)
+            # on the ground the rotors idle until the target asks to leave it (an autopilot
+            # runs no position control while landed: it would tip over in the wind)
+            motors(self.armed and (not st.landed or _asks_to_climb(target, st)))
+        self.plant.step(target, dt, self.wind)
         self._t_us += dt_us
         if self._world_step is not None:
             self._world_step(self.t_s)
@@ -476,7 +479,9 @@ class Autopilot:
         )
 
     def flight_sw_version(self) -> int:
-        return 0
+        """The personality's firmware version word (MAVLink's major.minor.patch.type)."""
+        version = getattr(self.personality, "flight_sw_version", None)
+        return int(version()) if callable(version) else 0
 
     def global_position(self) -> tuple[float, float, float]:
         p = self.state.position_ned_m
@@ -713,6 +718,23 @@ class Autopilot:
     @staticmethod
     def nan_target() -> TargetLocalNed:
         return TargetLocalNed(NAN3.copy(), NAN3.copy(), NAN3.copy())
+
+
+def _asks_to_climb(target: TargetLocalNed, state: PlantState) -> bool:
+    """Does ``target`` ask a landed vehicle to lift off (a higher position, or upward)?"""
+    if target.hold:
+        return False
+    z = float(state.position_ned_m[2])
+    pz, vz, az = (
+        float(target.position_m[2]),
+        float(target.velocity_mps[2]),
+        float(target.accel_mps2[2]),
+    )
+    return (
+        (not math.isnan(pz) and pz < z - 0.2)
+        or (not math.isnan(vz) and vz < -0.1)
+        or (not math.isnan(az) and az < -0.5)
+    )
 
 
 def _param_id(raw: bytes | str) -> str:

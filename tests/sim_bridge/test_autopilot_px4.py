@@ -244,6 +244,7 @@ def test_set_message_interval_and_request_message(h):
     av = h.of("AUTOPILOT_VERSION", GCS_LINK)
     assert len(av) == 1
     assert av[0].capabilities & mav.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    assert av[0].flight_sw_version >> 16 == (1 << 8) | 17  # v1.17
     assert h.command(512, 9999) == [mav.MAV_RESULT_UNSUPPORTED]
     assert h.command(31337) == [mav.MAV_RESULT_UNSUPPORTED]
 
@@ -286,3 +287,19 @@ def test_runs_are_deterministic():
         return [m.pack(packer) for _, _, m in h.log]
 
     assert run() == run()
+
+
+def test_armed_on_the_ground_it_rests_in_a_strong_wind_until_told_to_climb():
+    from sim_bridge.wind import WindConfig
+
+    h = Harness(Px4Personality, wind=WindConfig(mean_ned_mps=(8.0, 6.0, 0.0)))
+    h.advance(4.5)
+    assert h.command(400, 1, NAN) == [ACCEPTED]
+    h.advance(10.0)
+    st = h.ap.state
+    assert st.landed
+    assert st.position_ned_m.tolist() == [0.0, 0.0, 0.0]  # no sliding, no hopping
+    h.command(22, *([NAN] * 7))
+    h.advance(8.0)
+    assert -h.ap.state.position_ned_m[2] == pytest.approx(2.5, abs=0.35)
+    assert math.hypot(*h.ap.state.position_ned_m[:2]) < 1.0  # held against the wind

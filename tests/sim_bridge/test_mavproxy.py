@@ -61,11 +61,17 @@ def test_mavproxy_shows_mode_and_position(tmp_path):
         raise AssertionError(f"MAVProxy never printed {needle!r}: {''.join(lines)}")
 
     try:
-        read_until("Received", 20.0)  # connected, parameters fetched
+        read_until("Mode POSCTL", 30.0)  # connected, the mode shown
         assert mp.stdin is not None
-        mp.stdin.write("status LOCAL_POSITION_NED\n")
-        mp.stdin.flush()
-        read_until("LOCAL_POSITION_NED {", 10.0)
+        for attempt in range(10):  # until MAVProxy has the message to show (bounded)
+            mp.stdin.write("status LOCAL_POSITION_NED\n")
+            mp.stdin.flush()
+            try:
+                read_until("LOCAL_POSITION_NED {", 1.0)
+                break
+            except AssertionError:
+                if attempt == 9:
+                    raise
         mp.stdin.write("exit\n")
         mp.stdin.flush()
         rest, _ = mp.communicate(timeout=20)

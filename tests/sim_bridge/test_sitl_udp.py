@@ -342,3 +342,87 @@ def test_cli_bad_endpoint_exit_2():
     )
     assert proc.returncode == 2
     assert "port" in proc.stderr
+
+
+def test_pymavlink_client_flies_the_ardupilot_personality_and_guid_timeout_brakes():
+    c = Client()
+    cfg = ServerConfig(
+        endpoints=[f"udpout:127.0.0.1:{c.port}"], speed=5.0, session={"personality": "ardupilot"}
+    )
+    stop = threading.Event()
+    out: dict = {}
+    th = run_server(cfg, stop, out)
+    try:
+        hb = c.wait_for("HEARTBEAT")
+        assert (hb.autopilot, hb.custom_mode) == (3, 0)  # ARDUPILOTMEGA, STABILIZE
+        assert c.inbox == [] or all(m.get_type() == "HEARTBEAT" for m in c.inbox)
+        c.send(
+            "HEARTBEAT",
+            type=6,
+            autopilot=8,
+            base_mode=0,
+            custom_mode=0,
+            system_status=0,
+            mavlink_version=3,
+        )
+        c.send(
+            "REQUEST_DATA_STREAM",
+            target_system=1,
+            target_component=1,
+            req_stream_id=6,
+            req_message_rate=10,
+            start_stop=1,
+        )  # POSITION at 10 Hz
+        c.wait_for("LOCAL_POSITION_NED")
+        assert c.command(176, 1, 4) == [0]  # GUIDED needs no setpoint stream
+        assert c.wait_for("HEARTBEAT", pred=lambda m: m.custom_mode == 4)
+        for _ in range(40):  # until the EKF is ready (4 s of simulated time)
+            res = c.command(400, 1, 0)
+            if res == [0]:
+                break
+            assert res == [4]  # MAV_RESULT_FAILED, as ArduPilot refuses
+            c.pump(0.1)
+        assert res == [0]
+        c.pump(0.5)  # ArduCopter holds the motors for 2 s after arming
+        assert c.command(22, 0, 0, 0, 0, 0, 0, 5.0) == [0]
+        c.wait_for("LOCAL_POSITION_NED", 15, lambda m: m.z < -4.6)
+        for _ in range(100):  # 2 s of wall = 10 s of flight at 10 Hz
+            c.send(
+                "SET_POSITION_TARGET_LOCAL_NED",
+                time_boot_ms=0,
+                target_system=1,
+                target_component=1,
+                coordinate_frame=1,
+                type_mask=0xDC7,
+                x=0.0,
+                y=0.0,
+                z=0.0,
+                vx=2.0,
+                vy=0.0,
+                vz=0.0,
+                afx=0.0,
+                afy=0.0,
+                afz=0.0,
+                yaw=0.0,
+                yaw_rate=0.0,
+            )
+            c.pump(0.02)
+        c.inbox = [m for m in c.inbox if m.get_type() == "LOCAL_POSITION_NED"][-1:]
+        last = c.wait_for("LOCAL_POSITION_NED")
+        assert last.vx == pytest.approx(2.0, abs=0.3)
+        t_last = last.time_boot_ms
+        samples = []
+        while True:
+            m = c.wait_for("LOCAL_POSITION_NED")
+            samples.append(m)
+            if m.time_boot_ms > t_last + 6000:
+                break
+        moving = [m for m in samples if m.time_boot_ms < t_last + 2500]
+        assert moving
+        assert all(m.vx > 1.5 for m in moving)  # still following the last target
+        stopped = next(m for m in samples if abs(m.vx) < 0.2)
+        assert stopped.time_boot_ms - t_last >= 3000  # GUID_TIMEOUT, then it brakes
+        assert abs(samples[-1].vx) < 0.2  # and holds
+    finally:
+        stop.set()
+        th.join(10)
