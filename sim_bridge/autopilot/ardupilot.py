@@ -93,7 +93,6 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from companion.geo import ned_to_global
 from sim_bridge.autopilot.core import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
@@ -1088,35 +1087,10 @@ class ArduPilotPersonality(Personality):
 
     # ---------------------------------------------------------- telemetry
     def _local_position(self) -> Any | None:
-        if not self.ekf_ready:
-            return None  # no EKF origin yet
-        st = self.ap.state
-        p, v = st.position_ned_m, st.velocity_ned_mps
-        return mav.MAVLink_local_position_ned_message(
-            self.ap.time_boot_ms, *(float(x) for x in p), *(float(x) for x in v)
-        )
+        return self.ap.local_position() if self.ekf_ready else None  # no EKF origin yet
 
     def _home_position(self) -> Any | None:
-        if not self.ekf_ready:
-            return None
-        h = self.ap.config.home
-        hx, hy, hz = self.ap.nav.home_ned_m
-        lat, lon, alt = ned_to_global(
-            hx, hy, hz, h.latitude_deg, h.longitude_deg, h.altitude_amsl_m
-        )
-        return mav.MAVLink_home_position_message(
-            round(lat * 1e7),
-            round(lon * 1e7),
-            round(alt * 1000),
-            hx,
-            hy,
-            hz,
-            [1.0, 0.0, 0.0, 0.0],
-            0.0,
-            0.0,
-            0.0,
-            int(self.ap.t_s * 1e6),
-        )
+        return self.ap.home_position() if self.ekf_ready else None
 
     def _gps_global_origin(self) -> Any | None:
         if not self.ekf_ready:

@@ -508,9 +508,9 @@ class Autopilot:
             mav.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             mav.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
             mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self._attitude_quaternion,
-            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
+            mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position,
             mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
-            mav.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mav.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
             mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
             mav.MAVLINK_MSG_ID_VFR_HUD: self._vfr_hud,
             mav.MAVLINK_MSG_ID_ALTITUDE: self._altitude,
@@ -562,7 +562,7 @@ class Autopilot:
             self.time_boot_ms, w, x, y, z, 0.0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]
         )
 
-    def _local_position(self) -> Any:
+    def local_position(self) -> Any:
         st = self.state
         p, v = st.position_ned_m, st.velocity_ned_mps
         return mav.MAVLink_local_position_ned_message(
@@ -592,7 +592,7 @@ class Autopilot:
             hdg,
         )
 
-    def _home_position(self) -> Any:
+    def home_position(self) -> Any:
         h = self.config.home
         hx, hy, hz = self.nav.home_ned_m
         lat, lon, alt = ned_to_global(

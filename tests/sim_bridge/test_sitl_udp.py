@@ -64,6 +64,28 @@ class Client:
         assert self.peer is not None
         self.sock.sendto(self.codec.encode(name, **fields), self.peer)
 
+    def velocity(self, vx: float, vy: float = 0.0, vz: float = 0.0) -> None:
+        """A velocity-only SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED, yaw ignored)."""
+        self.send(
+            "SET_POSITION_TARGET_LOCAL_NED",
+            time_boot_ms=0,
+            target_system=1,
+            target_component=1,
+            coordinate_frame=1,
+            type_mask=0xDC7,
+            x=0.0,
+            y=0.0,
+            z=0.0,
+            vx=vx,
+            vy=vy,
+            vz=vz,
+            afx=0.0,
+            afy=0.0,
+            afz=0.0,
+            yaw=0.0,
+            yaw_rate=0.0,
+        )
+
     def command(self, cmd: int, *params: float) -> list[int]:
         p = [*params, *([0.0] * (7 - len(params)))]
         self.send(
@@ -138,48 +160,12 @@ def test_pymavlink_client_flies_the_px4_personality(px4_server):
     assert c.command(22, *([math.nan] * 7)) == [0]
     c.wait_for("LOCAL_POSITION_NED", 10, lambda m: m.z < -2.2)
     for _ in range(10):
-        c.send(
-            "SET_POSITION_TARGET_LOCAL_NED",
-            time_boot_ms=0,
-            target_system=1,
-            target_component=1,
-            coordinate_frame=1,
-            type_mask=0xDC7,
-            x=0.0,
-            y=0.0,
-            z=0.0,
-            vx=2.0,
-            vy=0.0,
-            vz=0.0,
-            afx=0.0,
-            afy=0.0,
-            afz=0.0,
-            yaw=0.0,
-            yaw_rate=0.0,
-        )
+        c.velocity(2.0)
         c.pump(0.01)
     assert c.command(176, 1, 6) == [0, 0]
     t_end = time.monotonic() + 2.0
     while time.monotonic() < t_end:
-        c.send(
-            "SET_POSITION_TARGET_LOCAL_NED",
-            time_boot_ms=0,
-            target_system=1,
-            target_component=1,
-            coordinate_frame=1,
-            type_mask=0xDC7,
-            x=0.0,
-            y=0.0,
-            z=0.0,
-            vx=2.0,
-            vy=0.0,
-            vz=0.0,
-            afx=0.0,
-            afy=0.0,
-            afz=0.0,
-            yaw=0.0,
-            yaw_rate=0.0,
-        )
+        c.velocity(2.0)
         c.pump(0.02)
     c.inbox.clear()
     lp = c.wait_for("LOCAL_POSITION_NED")
@@ -387,25 +373,7 @@ def test_pymavlink_client_flies_the_ardupilot_personality_and_guid_timeout_brake
         assert c.command(22, 0, 0, 0, 0, 0, 0, 5.0) == [0]
         c.wait_for("LOCAL_POSITION_NED", 15, lambda m: m.z < -4.6)
         for _ in range(100):  # 2 s of wall = 10 s of flight at 10 Hz
-            c.send(
-                "SET_POSITION_TARGET_LOCAL_NED",
-                time_boot_ms=0,
-                target_system=1,
-                target_component=1,
-                coordinate_frame=1,
-                type_mask=0xDC7,
-                x=0.0,
-                y=0.0,
-                z=0.0,
-                vx=2.0,
-                vy=0.0,
-                vz=0.0,
-                afx=0.0,
-                afy=0.0,
-                afz=0.0,
-                yaw=0.0,
-                yaw_rate=0.0,
-            )
+            c.velocity(2.0)
             c.pump(0.02)
         c.inbox = [m for m in c.inbox if m.get_type() == "LOCAL_POSITION_NED"][-1:]
         last = c.wait_for("LOCAL_POSITION_NED")
