@@ -9,10 +9,14 @@ Use the ``mqtt_broker`` fixture (function scope: each test gets its own broker a
         mqtt_broker.pause()            # SIGSTOP: a broker that accepts TCP but never answers
         mqtt_broker.resume()
 
-Register it suite-wide with ``pytest_plugins = ["mqtt_broker"]`` in ``tests/conftest.py``
-(``tests/`` is on ``sys.path`` because the suite has no ``__init__.py`` files); a test module
-may also name it in its own ``pytest_plugins``. Tests are skipped when no ``mosquitto``
-binary is found (``$MOSQUITTO``, ``PATH``, ``/usr/sbin``).
+``mqtt_tls_broker`` is the same with a TLS listener (``mqtts://``) and a throw-away CA made
+with the ``openssl`` command (``broker.tls.ca_file``).
+
+Register it suite-wide with ``pytest_plugins = ["tests.mqtt_broker"]`` in
+``tests/conftest.py`` (the suite runs with ``--import-mode=importlib``, and the checkout is
+on ``sys.path``, so ``tests`` imports as a namespace package); a test module may also name
+it in its own ``pytest_plugins`` (pytest loads a plugin once). Tests are skipped when no
+``mosquitto`` binary is found (``$MOSQUITTO``, ``PATH``, ``/usr/sbin``).
 
 The broker listens on 127.0.0.1 only, anonymous, no persistence; its log goes to
 ``mosquitto.log`` in the test's temporary directory and is shown when it fails to start.
@@ -30,13 +34,24 @@ import shutil
 import signal
 import socket
 import subprocess
+import tempfile
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 
-__all__ = ["MosquittoBroker", "find_mosquitto", "free_port", "mqtt_broker", "running_broker"]
+__all__ = [
+    "MosquittoBroker",
+    "TlsFiles",
+    "find_mosquitto",
+    "free_port",
+    "mqtt_broker",
+    "mqtt_tls_broker",
+    "running_broker",
+    "throwaway_pki",
+]
 
 HOST = "127.0.0.1"
 START_TIMEOUT_S = 10.0
@@ -68,9 +83,12 @@ def _accepts(port: int) -> bool:
 class MosquittoBroker:
     """One mosquitto process on ``127.0.0.1:port`` (see the module notes)."""
 
-    def __init__(self, *, binary: str, workdir: Path, port: int | None = None) -> None:
+    def __init__(
+        self, *, binary: str, workdir: Path, port: int | None = None, tls: TlsFiles | None = None
+    ) -> None:
         self.binary = binary
         self.workdir = workdir
+        self.tls = tls
         self.port = free_port() if port is None else port
         self.config_path = workdir / "mosquitto.conf"
         self.log_path = workdir / "mosquitto.log"
@@ -79,7 +97,8 @@ class MosquittoBroker:
 
     @property
     def url(self) -> str:
-        return f"mqtt://{HOST}:{self.port}"
+        scheme = "mqtts" if self.tls is not None else "mqtt"
+        return f"{scheme}://{HOST}:{self.port}"
 
     @property
     def host(self) -> str:
@@ -101,6 +120,12 @@ class MosquittoBroker:
             "log_dest stdout\n"
             "log_type error\nlog_type warning\nlog_type notice\nlog_type information\n"
             "connection_messages true\n"
+            + (
+                f"cafile {self.tls.ca_file}\ncertfile {self.tls.cert_file}\n"
+                f"keyfile {self.tls.key_file}\n"
+                if self.tls is not None
+                else ""
+            )
         )
 
     def log(self) -> str:
@@ -189,13 +214,57 @@ class MosquittoBroker:
         self._proc = None
 
 
+@dataclass(frozen=True, slots=True)
+class TlsFiles:
+    ca_file: Path  # the test CA's certificate (what clients verify against)
+    cert_file: Path  # the broker's certificate, for IP 127.0.0.1 and DNS localhost
+    key_file: Path
+
+
+def _openssl(*args: str) -> None:
+    subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=30)
+
+
 @contextlib.contextmanager
-def running_broker(workdir: Path) -> Iterator[MosquittoBroker]:
+def throwaway_pki() -> Iterator[TlsFiles]:
+    """A throw-away CA and a broker certificate (openssl CLI; the test is skipped without it).
+
+    Run as root, mosquitto drops to its own user before reading the files, so they are made
+    in a world-readable temporary directory outside pytest's (private) one, and removed.
+    """
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    d = Path(tempfile.mkdtemp(prefix="fpid-mqtt-pki-"))
+    try:
+        d.chmod(0o755)
+        ca_key, ca, key, csr, cert = (
+            d / n for n in ("ca.key", "ca.pem", "b.key", "b.csr", "b.pem")
+        )
+        ext = d / "ext.cnf"
+        ext.write_text(
+            "subjectAltName=IP:127.0.0.1,DNS:localhost\nbasicConstraints=CA:FALSE\n"
+            "keyUsage=digitalSignature\nextendedKeyUsage=serverAuth\n"
+        )
+        ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
+        _openssl("req", "-x509", *ec, "-days", "1", "-subj", "/CN=fpid-apfm test CA",
+                 "-keyout", str(ca_key), "-out", str(ca))  # fmt: skip
+        _openssl("req", *ec, "-subj", "/CN=127.0.0.1", "-keyout", str(key), "-out", str(csr))
+        sign = ("-CA", str(ca), "-CAkey", str(ca_key), "-CAcreateserial", "-days", "1")
+        _openssl("x509", "-req", "-in", str(csr), *sign, "-extfile", str(ext), "-out", str(cert))
+        for f in d.iterdir():
+            f.chmod(0o644)
+        yield TlsFiles(ca, cert, key)
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def running_broker(workdir: Path, tls: TlsFiles | None = None) -> Iterator[MosquittoBroker]:
     """A started broker in ``workdir``, stopped on exit; skips the test if none is installed."""
     binary = find_mosquitto()
     if binary is None:
         pytest.skip("mosquitto is not installed")
-    broker = MosquittoBroker(binary=binary, workdir=workdir)
+    broker = MosquittoBroker(binary=binary, workdir=workdir, tls=tls)
     broker.start()
     try:
         yield broker
@@ -207,4 +276,11 @@ def running_broker(workdir: Path) -> Iterator[MosquittoBroker]:
 def mqtt_broker(tmp_path: Path) -> Iterator[MosquittoBroker]:
     """A Mosquitto broker of this test's own, on a free 127.0.0.1 port."""
     with running_broker(tmp_path) as broker:
+        yield broker
+
+
+@pytest.fixture
+def mqtt_tls_broker(tmp_path: Path) -> Iterator[MosquittoBroker]:
+    """The same with a TLS listener (``mqtts://``); ``broker.tls.ca_file`` verifies it."""
+    with throwaway_pki() as tls, running_broker(tmp_path, tls) as broker:
         yield broker

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import itertools
-import re
 import socket
+import ssl
 import time
+import warnings
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -91,7 +93,8 @@ async def until(pub: MqttPublisher, predicate) -> PublisherStats:
 
 @contextlib.asynccontextmanager
 async def subscriber(broker: MosquittoBroker, topic: str = DEFAULT_TOPIC, qos: int = 0):
-    async with aiomqtt.Client(broker.host, broker.port, timeout=WAIT_S) as client:
+    tls = None if broker.tls is None else ssl.create_default_context(cafile=broker.tls.ca_file)
+    async with aiomqtt.Client(broker.host, broker.port, timeout=WAIT_S, tls_context=tls) as client:
         await client.subscribe(topic, qos=qos)
         yield client
 
@@ -392,7 +395,7 @@ async def test_a_stalled_broker_times_out_the_publish_and_publishing_resumes(mqt
 
 
 async def test_cancelling_stops_promptly_and_disconnects_cleanly(mqtt_broker):
-    pub = publisher(mqtt_broker.url)
+    pub = publisher(mqtt_broker.url, client_id="fpid-test-publisher")
     task = asyncio.create_task(pub.run())
     await until(pub, lambda s: s.connected)
     task.cancel()
@@ -404,14 +407,14 @@ async def test_cancelling_stops_promptly_and_disconnects_cleanly(mqtt_broker):
     async with running(pub):
         await until(pub, lambda s: s.connects == 2)
     # a round trip of our own through the single-threaded broker, after the DISCONNECT
-    # reached its socket: by then it has handled it
+    # reached its socket: by then the broker has handled it
     async with subscriber(mqtt_broker, topic="fpid-apfm/test/probe"):
         pass
     mqtt_broker.stop()  # mosquitto's log is complete once it has exited
     log = mqtt_broker.log()
-    assert log.count(" disconnected.") == 3  # a DISCONNECT each time, not a dropped socket
-    # (the fixture's readiness probe is the "<unknown>" client that just closes its socket)
-    assert not re.search(r"Client (?!<unknown>)\S+ closed its connection", log)
+    # a DISCONNECT each time, never a dropped socket
+    assert log.count("Client fpid-test-publisher disconnected.") == 2
+    assert "Client fpid-test-publisher closed its connection" not in log
 
 
 async def test_cancelling_during_a_stalled_connect_leaves_no_connection_open():
@@ -444,6 +447,26 @@ async def test_cancelling_during_a_stalled_connect_leaves_no_connection_open():
                 await task
             await closed.wait()  # the publisher closed its half-open attempt
         assert not open_conns
+
+
+async def test_tls_publishing_verifies_the_broker_against_the_ca_file(mqtt_tls_broker):
+    broker = mqtt_tls_broker
+    assert broker.url.startswith("mqtts://")
+    pub = publisher(broker.url, ca_file=broker.tls.ca_file)
+    async with subscriber(broker) as sub, running(pub):
+        pub.offer(payload(5))
+        assert decode_payload(await next_payload(sub)).seq == 5
+    # a publisher that trusts only the system's CAs refuses this broker's certificate.
+    # (paho-mqtt 2.2 does not close its SSL socket when the handshake fails; the garbage
+    # collector does, with a ResourceWarning that is paho's, not ours: kept out of the way.)
+    untrusting = publisher(broker.url)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ResourceWarning)
+        async with running(untrusting):
+            stats = await until(untrusting, lambda s: s.connect_failures >= 1)
+        gc.collect()
+    assert stats.connects == 0
+    assert "CERTIFICATE_VERIFY_FAILED" in (stats.last_error or "")
 
 
 async def test_running_twice_at_once_is_refused(mqtt_broker):
