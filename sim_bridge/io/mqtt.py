@@ -25,7 +25,9 @@ waits, never raises for broker trouble) and :meth:`MqttPublisher.run` publishes 
   only ever ends, with ``MqttError``, when the broker goes away). A session also ends
   when a publish fails or is not completed within ``publish_timeout_s`` (for QoS 0 when it
   is written to the socket, for QoS 1 and 2 when the broker acknowledges it); the payload
-  it was sending goes back into the slot unless a newer one is already there.
+  it was sending goes back into the slot unless a newer one is already there (then it
+  counts as dropped). Every offered payload is counted exactly once: published, dropped,
+  expired, or still pending (see :class:`PublisherStats`).
 * **Reconnecting.** After a failed connection attempt (``stats.connect_failures``) or a
   lost session (``stats.disconnects``) the publisher waits, then tries again: the wait
   starts at ``backoff_initial_s`` and doubles up to ``backoff_max_s``; a successful
@@ -33,13 +35,18 @@ waits, never raises for broker trouble) and :meth:`MqttPublisher.run` publishes 
   there is one publisher per simulation, and determinism helps the tests.
 * **Stopping.** Cancel the task running :meth:`run`. A connection attempt in progress is
   allowed to finish (aiomqtt connects in an executor thread and cannot abandon it; this is
-  bounded by ``connect_timeout_s``) and is then closed, so no socket or thread is left
-  behind; a live session disconnects gracefully (bounded by ``connect_timeout_s`` too).
-* **Errors.** Misuse and bad configuration raise at construction, before any I/O:
-  :class:`BrokerUrlError` (a ``ValueError``) for a bad URL, :class:`MqttPublisherError` for
-  the rest (an unreadable CA file, running twice at once). Broker trouble never raises
-  from ``offer`` or ``run``: it is counted in :class:`PublisherStats` and logged at most once
-  per ``log_interval_s``.
+  bounded by ``connect_timeout_s``) and is then closed; a live session sends DISCONNECT
+  (bounded by ``connect_timeout_s`` too). A failed attempt's socket is closed as well
+  (aiomqtt 2.5 leaves it open after a CONNACK timeout), so a stalled broker that wakes up
+  later finds no forgotten connections. (One leak is paho-mqtt's own: when a TLS handshake
+  fails it drops the socket without closing it, and the garbage collector closes it.)
+* **Errors.** Bad configuration fails before any I/O: building :class:`MqttPublisherConfig`
+  raises pydantic's ``ValidationError`` naming the field (a URL's message comes from
+  :class:`BrokerUrlError`, a ``ValueError``; :func:`parse_broker_url` raises it directly),
+  and building the publisher raises :class:`MqttPublisherError` for a CA file that cannot
+  be loaded. Running one publisher twice at once raises :class:`MqttPublisherError`.
+  Broker trouble never raises from ``offer`` or ``run``: it is counted in
+  :class:`PublisherStats` and logged at most once per ``log_interval_s``.
 
 URLs: ``mqtt://HOST[:PORT]`` (default port 1883) or ``mqtts://HOST[:PORT]`` (TLS, default
 8883, verified against ``ca_file`` or the system's trust store), with optional
