@@ -87,6 +87,8 @@ def _config(args: argparse.Namespace) -> Any:
         data["duration_s"] = args.duration
     if args.personality:
         data["session"]["personality"] = args.personality
+    if args.mqtt:
+        data["mqtt"] = {**(data.get("mqtt") or {}), "url": args.mqtt}
     if args.signing_key:
         data["session"]["signing_key_hex"] = _read_key(args.signing_key)
     return validate_model(ServerConfig, data, "command line")
@@ -127,6 +129,7 @@ async def _run(args: argparse.Namespace) -> int:
                     "lockstep_frames": stats.lockstep_frames,
                     "lockstep_timeouts": stats.lockstep_timeouts,
                     "links": stats.session,
+                    "mqtt": stats.mqtt,
                 }
             )
         )

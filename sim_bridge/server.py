@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -47,6 +48,7 @@ from companion.config import StrictModel
 from companion.io.udp import UdpLink
 from companion.link.endpoints import Endpoint
 from companion.scenario.models import Scenario
+from sim_bridge.io.mqtt import MqttPublisher, MqttPublisherConfig
 from sim_bridge.session import SessionConfig, SitlSession
 
 __all__ = ["ServerConfig", "ServerStats", "serve"]
@@ -70,6 +72,9 @@ class ServerConfig(StrictModel):
     )
     frame_s: float = Field(0.02, gt=0, le=1.0, description="simulated time per frame, s")
     duration_s: float | None = Field(None, gt=0, description="stop after this, s (sim)")
+    mqtt: MqttPublisherConfig | None = Field(
+        None, description="publish the obstacles on this broker (None: MAVLink only)"
+    )
     session: SessionConfig = SessionConfig()
 
     def parsed_endpoints(self) -> list[Endpoint]:
@@ -84,6 +89,7 @@ class ServerStats:
     wall_s: float = 0.0
     sim_s: float = 0.0
     session: dict[str, Any] = field(default_factory=dict)  # per-link counters at the end
+    mqtt: dict[str, Any] = field(default_factory=dict)  # publisher counters at the end
 
 
 async def serve(
@@ -113,6 +119,7 @@ async def serve(
         for i, ep in enumerate(endpoints)
     ]
     answer = asyncio.Event()
+    publisher = MqttPublisher(config=config.mqtt) if config.mqtt is not None else None
     async with contextlib.AsyncExitStack() as stack:
         for link in links:
             await stack.enter_async_context(link)
@@ -131,6 +138,9 @@ async def serve(
                 per_link.setdefault(i, []).append(msg)
             for i, msgs in per_link.items():
                 links[i].send_batch_nowait(msgs)
+            for payload in sess.take_payloads():
+                if publisher is not None:
+                    publisher.offer(payload)  # never waits: a latest-value slot
 
         async def pace() -> None:
             loop = asyncio.get_running_loop()
@@ -180,12 +190,22 @@ async def serve(
             await stop.wait()
             for link in links:
                 await link.aclose()
+            if publisher_task is not None:
+                publisher_task.cancel()
 
         async with asyncio.TaskGroup() as tg:
             for i, link in enumerate(links):
                 tg.create_task(receive(i, link), name=f"sim-bridge rx link{i}")
             tg.create_task(pace(), name="sim-bridge pace")
+            publisher_task = (
+                tg.create_task(publisher.run(), name="sim-bridge mqtt")
+                if publisher is not None
+                else None
+            )
             tg.create_task(watch_stop(), name="sim-bridge stop")
+    if publisher is not None:
+        pub = dataclasses.asdict(publisher.stats)
+        stats.mqtt = {k: v for k, v in pub.items() if isinstance(v, int | bool)}
     return stats
 
 

@@ -10,6 +10,9 @@ link and dropped) and hands the messages to the autopilot; ``advance(t_s)`` move
 simulated time; ``outgoing()`` encodes what the autopilot queued into ``(link, frame)``
 pairs. The asyncio server (:mod:`sim_bridge.server`) only moves those bytes between
 sockets and paces time, so a whole session runs in a unit test with no sockets at all.
+The world's obstacles go out with the telemetry (OBSTACLE_DISTANCE, OBSTACLE_DISTANCE_3D,
+ADSB_VEHICLE for moving transponders: :mod:`sim_bridge.broadcast`), and as MQTT payloads
+that :meth:`take_payloads` hands to the server's publisher.
 
 Lockstep bookkeeping lives here too, because it is about message content, not I/O: the
 session remembers the ``time_boot_ms`` of the last LOCAL_POSITION_NED it sent on the
@@ -33,6 +36,7 @@ from companion.scenario.world import World
 from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
 from sim_bridge.autopilot.core import Autopilot, Personality, SitlConfig
 from sim_bridge.autopilot.px4 import Px4Personality
+from sim_bridge.broadcast import BroadcastConfig, ObstacleBroadcaster
 from sim_bridge.vehicle.quadrotor import QuadrotorPlant
 from sim_bridge.wind import build_wind
 
@@ -48,6 +52,10 @@ _SIGNING_EPOCH_UNIX = 1420070400.0
 class SessionConfig(StrictModel):
     personality: PersonalityName = "px4"
     sitl: SitlConfig = SitlConfig()
+    broadcast: BroadcastConfig = Field(
+        default_factory=BroadcastConfig,
+        description="the world's obstacles on MAVLink (each kind switchable) and for MQTT",
+    )
     start_on_ground: bool = Field(
         True, description="boot landed below the path start (else airborne at the start)"
     )
@@ -116,6 +124,10 @@ class SitlSession:
         self.plant = QuadrotorPlant.from_config(None, initial_position_ned_m=p0, seed=scenario.seed)
         self.world = World(scenario.obstacles, scenario.workspace)
         self._extra = extra_telemetry
+        self.broadcaster = ObstacleBroadcaster.for_obstacles(
+            scenario.obstacles, config=config.broadcast, home=config.sitl.home
+        )
+        self._payloads: list[bytes] = []
         # signing timestamps follow real time when the edge injects a clock (peers compare
         # them with their own), else the configured epoch plus simulated time
         self._signing_clock = signing_clock
@@ -178,6 +190,15 @@ class SitlSession:
         """What the autopilot (and the world's broadcasts) queued, as (link, message)."""
         ap = self.autopilot
         pairs = ap.drain()
+        st = ap.state
+        cast = self.broadcaster.step(
+            ap.t_s, self.world.snapshot(), st.position_ned_m, st.quaternion_wxyz
+        )
+        if cast.messages:
+            for lk in self._links.codecs:
+                pairs.extend((lk, m) for m in cast.messages)
+        if cast.payload is not None:
+            self._payloads.append(cast.payload)
         if self._extra is not None:
             for link, msg in self._extra(ap.t_s, self):
                 if link is None:
@@ -193,6 +214,11 @@ class SitlSession:
             self._links.counters[link].frames_out += 1
             if link == lock.link and msg.get_msgId() == MSG_LOCAL_POSITION_NED:
                 lock.sent_ms = int(msg.time_boot_ms)
+        return out
+
+    def take_payloads(self) -> list[bytes]:
+        """MQTT obstacle payloads built since the last call (the server publishes them)."""
+        out, self._payloads = self._payloads, []
         return out
 
     def outgoing(self) -> list[tuple[int, bytes]]:

@@ -20,6 +20,9 @@ settings.load_profile("default")
 
 CONFIGS = config_dir()
 
+# a real Mosquitto on a free loopback port, per test (tests/mqtt_broker.py)
+pytest_plugins = ["tests.mqtt_broker"]
+
 
 def pytest_configure(config: pytest.Config) -> None:
     """Keep the test run from reading or writing the user's ~/.cache.

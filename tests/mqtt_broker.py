@@ -15,8 +15,8 @@ with the ``openssl`` command (``broker.tls.ca_file``).
 Register it suite-wide with ``pytest_plugins = ["tests.mqtt_broker"]`` in
 ``tests/conftest.py`` (the suite runs with ``--import-mode=importlib``, and the checkout is
 on ``sys.path``, so ``tests`` imports as a namespace package); a test module may also name
-it in its own ``pytest_plugins`` (pytest loads a plugin once). Tests are skipped when no
-``mosquitto`` binary is found (``$MOSQUITTO``, ``PATH``, ``/usr/sbin``).
+it in its own ``pytest_plugins`` (pytest loads a plugin once). A test fails (it is never
+skipped) when no ``mosquitto`` binary is found (``$MOSQUITTO``, ``PATH``, ``/usr/sbin``).
 
 The broker listens on 127.0.0.1 only, anonymous, no persistence; its log goes to
 ``mosquitto.log`` in the test's temporary directory and is shown when it fails to start.
@@ -227,13 +227,15 @@ def _openssl(*args: str) -> None:
 
 @contextlib.contextmanager
 def throwaway_pki() -> Iterator[TlsFiles]:
-    """A throw-away CA and a broker certificate (openssl CLI; the test is skipped without it).
+    """A throw-away CA and a broker certificate (openssl CLI; the test fails without it).
 
     Run as root, mosquitto drops to its own user before reading the files, so they are made
     in a world-readable temporary directory outside pytest's (private) one, and removed.
     """
     if shutil.which("openssl") is None:
-        pytest.skip("openssl is not installed")
+        pytest.fail(
+            "openssl is not installed (it ships with the machine image; apt-get install openssl)"
+        )
     d = Path(tempfile.mkdtemp(prefix="fpid-mqtt-pki-"))
     try:
         d.chmod(0o755)
@@ -260,10 +262,12 @@ def throwaway_pki() -> Iterator[TlsFiles]:
 
 @contextlib.contextmanager
 def running_broker(workdir: Path, tls: TlsFiles | None = None) -> Iterator[MosquittoBroker]:
-    """A started broker in ``workdir``, stopped on exit; skips the test if none is installed."""
+    """A started broker in ``workdir``, stopped on exit; fails the test if none is installed."""
     binary = find_mosquitto()
     if binary is None:
-        pytest.skip("mosquitto is not installed")
+        pytest.fail(
+            "mosquitto is not installed: tools/test.sh installs it (apt-get install mosquitto)"
+        )
     broker = MosquittoBroker(binary=binary, workdir=workdir, tls=tls)
     broker.start()
     try:

@@ -12,10 +12,15 @@ if [ ! -x .venv/bin/mavproxy.py ]; then
     .venv/bin/python -m pip install --quiet --no-deps "MAVProxy==1.8.75" "pyserial==3.5" \
         2> >(grep -v '^WARNING: Location' >&2)
 fi
-# Mosquitto: the MQTT tests start their own broker on a free port from this binary.
-if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then
-    echo "installing mosquitto (apt-get)" >&2
-    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mosquitto) >&2
+# Mosquitto: the MQTT tests start their own broker on a free port from this binary;
+# openssl makes the throw-away CA of the TLS test.
+need=""
+if ! command -v mosquitto >/dev/null 2>&1 && [ ! -x /usr/sbin/mosquitto ]; then need="mosquitto"; fi
+if ! command -v openssl >/dev/null 2>&1; then need="$need openssl"; fi
+if [ -n "$need" ]; then
+    echo "installing$need (apt-get)" >&2
+    # shellcheck disable=SC2086
+    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $need) >&2
 fi
 echo "== ruff"
 .venv/bin/ruff check companion sim_bridge tests tools

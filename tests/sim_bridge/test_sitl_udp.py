@@ -341,7 +341,9 @@ def test_pymavlink_client_flies_the_ardupilot_personality_and_guid_timeout_brake
     try:
         hb = c.wait_for("HEARTBEAT")
         assert (hb.autopilot, hb.custom_mode) == (3, 0)  # ARDUPILOTMEGA, STABILIZE
-        assert c.inbox == [] or all(m.get_type() == "HEARTBEAT" for m in c.inbox)
+        world = {"OBSTACLE_DISTANCE", "OBSTACLE_DISTANCE_3D", "ADSB_VEHICLE"}  # the scenario's
+        # unasked, the autopilot sends only HEARTBEAT (the rest is the world's broadcasts)
+        assert all(m.get_type() in {"HEARTBEAT", *world} for m in c.inbox)
         c.send(
             "HEARTBEAT",
             type=6,
