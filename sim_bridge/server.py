@@ -3,10 +3,10 @@
 Theory of operation
 -------------------
 One :class:`~sim_bridge.session.SitlSession` (all simulation and MAVLink logic, sans-IO)
-sits behind one :class:`~companion.io.udp.UdpLink` per endpoint. One ``TaskGroup`` runs a
-receive task per link (each message goes straight into the session) and the pacing loop,
-which advances simulated time in frames of ``frame_s`` and sends what the session queued
-after each frame.
+sits behind one :class:`~companion.io.udp.UdpLink` per endpoint. One ``TaskGroup`` runs the
+pacing loop, which, like an autopilot's main loop, takes in everything the links queued,
+advances simulated time by one frame of ``frame_s`` and sends what the session queued
+(several frames per datagram), plus the MQTT publisher when one is configured.
 
 Pacing:
 
@@ -45,6 +45,7 @@ from typing import Any
 from pydantic import Field
 
 from companion.config import StrictModel
+from companion.io import LinkClosedError
 from companion.io.udp import UdpLink
 from companion.link.endpoints import Endpoint
 from companion.scenario.models import Scenario
@@ -105,9 +106,20 @@ async def serve(
     ``on_ready`` receives the local (host, port) of every link once they are open.
     """
     endpoints = config.parsed_endpoints()
+    session_cfg = config.session
+    if config.mqtt is None and session_cfg.broadcast.mqtt.enabled:
+        # no broker: do not build the JSON payloads nobody will publish
+        cast = session_cfg.broadcast
+        session_cfg = session_cfg.model_copy(
+            update={
+                "broadcast": cast.model_copy(
+                    update={"mqtt": cast.mqtt.model_copy(update={"enabled": False})}
+                )
+            }
+        )
     sess = session or SitlSession(
         scenario,
-        config.session,
+        session_cfg,
         n_links=len(endpoints),
         lockstep_link=0,
         signing_clock=time.time,  # signing timestamps are compared with the peers' clocks
@@ -118,7 +130,6 @@ async def serve(
         UdpLink(endpoint=ep, codec=sess.codec(i), name=f"link{i}", queue_size=5000)
         for i, ep in enumerate(endpoints)
     ]
-    answer = asyncio.Event()
     publisher = MqttPublisher(config=config.mqtt) if config.mqtt is not None else None
     async with contextlib.AsyncExitStack() as stack:
         for link in links:
@@ -126,11 +137,29 @@ async def serve(
         if on_ready is not None:
             on_ready([lk.local_address for lk in links])
 
-        async def receive(i: int, link: UdpLink) -> None:
-            async for msg in link.messages():
-                sess.receive_message(i, msg)
-                if i == 0:
-                    answer.set()
+        def take_in() -> None:
+            """Everything the links have queued goes into the simulation, in arrival order."""
+            for i, link in enumerate(links):
+                for msg in link.drain():
+                    sess.receive_message(i, msg)
+
+        async def wait_answer(timeout_s: float) -> bool:
+            """Wait (wall time) until the last position sent on the lockstep link is answered."""
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + timeout_s
+            while True:
+                take_in()
+                if sess.lockstep_answered:
+                    return True
+                remaining = deadline - loop.time()
+                if remaining <= 0:
+                    return False
+                try:
+                    async with asyncio.timeout(remaining):  # cheaper than wait_for
+                        msg = await links[0].receive()
+                except TimeoutError:
+                    return False
+                sess.receive_message(0, msg)
 
         def flush() -> None:
             per_link: dict[int, list[Any]] = {}
@@ -160,7 +189,7 @@ async def serve(
                             config.lockstep_start_timeout_s if first else config.lockstep_timeout_s
                         )
                         first = False
-                        if not await _wait_answer(sess, answer, limit):
+                        if not await wait_answer(limit):
                             stats.lockstep_timeouts += 1
                             sess.disengage_lockstep()
                             wall0, sim0 = loop.time(), sess.t_s
@@ -175,11 +204,12 @@ async def serve(
                                 await asyncio.wait_for(stop.wait(), delay)
                             if stop.is_set():
                                 break
+                    take_in()
                     sess.advance(sess.t_s + config.frame_s)
                     stats.frames += 1
                     flush()
-                    if not (config.lockstep and sess.lockstep_engaged):
-                        await asyncio.sleep(0)  # let the receive tasks run
+            except LinkClosedError:
+                pass  # stopping: the links were closed under a wait
             finally:
                 stats.wall_s = time.perf_counter() - t0
                 stats.sim_s = sess.t_s
@@ -194,8 +224,6 @@ async def serve(
                 publisher_task.cancel()
 
         async with asyncio.TaskGroup() as tg:
-            for i, link in enumerate(links):
-                tg.create_task(receive(i, link), name=f"sim-bridge rx link{i}")
             tg.create_task(pace(), name="sim-bridge pace")
             publisher_task = (
                 tg.create_task(publisher.run(), name="sim-bridge mqtt")
@@ -207,18 +235,3 @@ async def serve(
         pub = dataclasses.asdict(publisher.stats)
         stats.mqtt = {k: v for k, v in pub.items() if isinstance(v, int | bool)}
     return stats
-
-
-async def _wait_answer(sess: SitlSession, answer: asyncio.Event, timeout_s: float) -> bool:
-    """Wait (wall time) until the last position sent on the lockstep link is answered."""
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout_s
-    while not sess.lockstep_answered:
-        answer.clear()  # single-threaded: no receive task runs between the check and here
-        remaining = deadline - loop.time()
-        if remaining <= 0:
-            return False
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(remaining):  # cheaper than wait_for: no extra task
-                await answer.wait()
-    return True
