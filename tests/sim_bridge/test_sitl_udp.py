@@ -396,3 +396,17 @@ def test_pymavlink_client_flies_the_ardupilot_personality_and_guid_timeout_brake
     finally:
         stop.set()
         th.join(10)
+
+
+def test_the_shipped_config_file_is_valid_and_bad_keys_are_named(tmp_path):
+    from companion.config import config_dir, load_toml_model
+    from companion.errors import ConfigError
+
+    cfg = load_toml_model(ServerConfig, config_dir() / "sim_bridge" / "default.toml")
+    assert cfg == ServerConfig()  # the file documents the defaults
+    bad = tmp_path / "bad.toml"
+    bad.write_text('speed = -2.0\n[session]\npersonality = "betaflight"\n')
+    with pytest.raises(ConfigError) as exc:
+        load_toml_model(ServerConfig, bad)
+    assert "speed" in str(exc.value)
+    assert "session.personality" in str(exc.value)
