@@ -15,8 +15,9 @@ from __future__ import annotations
 
 import socket
 from dataclasses import dataclass, field
+from typing import Any
 
-from companion.link.codec import MavlinkCodec
+from companion.link.codec import MavlinkCodec, build_message, frame_length
 
 __all__ = ["LockstepClient", "LockstepResult"]
 
@@ -58,6 +59,27 @@ class LockstepClient:
     def close(self) -> None:
         self._sock.close()
 
+    def _wanted(self, data: bytes) -> list[Any]:
+        """Decode only the frames this peer acts on (HEARTBEAT, LOCAL_POSITION_NED): the
+        rest of each datagram (attitude, obstacles, ...) is skipped by its msgid."""
+        out: list[Any] = []
+        i, n = 0, len(data)
+        while i < n:
+            length = frame_length(data[i : i + 10])
+            if length is None or i + length > n:
+                break
+            magic = data[i]
+            if magic == 0xFD:
+                mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            else:
+                mid = data[i + 5]
+            if mid in (MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED):
+                msg = self._codec.receive_frame(data[i : i + length])
+                if msg is not None:
+                    out.append(msg)
+            i += length
+        return out
+
     def run(self, until_time_boot_ms: int) -> LockstepResult:
         """Serve until a position at or past ``until_time_boot_ms``, or the server is gone."""
         res = LockstepResult(received=self._raw)
@@ -65,6 +87,25 @@ class LockstepClient:
         asked = False
         codec = self._codec
         vx, vy, vz = self._vel
+        answer = build_message(
+            "SET_POSITION_TARGET_LOCAL_NED",
+            time_boot_ms=0,
+            target_system=1,
+            target_component=1,
+            coordinate_frame=1,
+            type_mask=VELOCITY_ONLY_MASK,
+            x=0.0,
+            y=0.0,
+            z=0.0,
+            vx=vx,
+            vy=vy,
+            vz=vz,
+            afx=0.0,
+            afy=0.0,
+            afz=0.0,
+            yaw=0.0,
+            yaw_rate=0.0,
+        )
         while True:
             try:
                 data, addr = self._sock.recvfrom(65535)
@@ -73,7 +114,7 @@ class LockstepClient:
             peer = addr
             if self._record:
                 self._raw.append(data)
-            for msg in codec.receive_datagram(data):
+            for msg in self._wanted(data):
                 mid = msg.get_msgId()
                 if mid == MSG_HEARTBEAT and not asked:
                     asked = True
@@ -96,26 +137,10 @@ class LockstepClient:
                     stamp = int(msg.time_boot_ms)
                     res.positions += 1
                     res.last_time_boot_ms = stamp
-                    out = codec.encode(
-                        "SET_POSITION_TARGET_LOCAL_NED",
-                        time_boot_ms=stamp,
-                        target_system=msg.get_srcSystem(),
-                        target_component=msg.get_srcComponent(),
-                        coordinate_frame=1,
-                        type_mask=VELOCITY_ONLY_MASK,
-                        x=0.0,
-                        y=0.0,
-                        z=0.0,
-                        vx=vx,
-                        vy=vy,
-                        vz=vz,
-                        afx=0.0,
-                        afy=0.0,
-                        afz=0.0,
-                        yaw=0.0,
-                        yaw_rate=0.0,
-                    )
-                    self._sock.sendto(out, peer)
+                    answer.time_boot_ms = stamp  # one message object, re-stamped
+                    answer.target_system = msg.get_srcSystem()
+                    answer.target_component = msg.get_srcComponent()
+                    self._sock.sendto(codec.send(answer), peer)
                     res.setpoints_sent += 1
                     if stamp >= until_time_boot_ms:
                         return res
