@@ -48,6 +48,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
+    check = sub.add_parser(
+        "check-config", help="validate a daemon configuration file (and what it refers to)"
+    )
+    check.add_argument("file", nargs="?", help="TOML file (default: configs/companion.toml)")
+
     bench = sub.add_parser("bench", help="measure speed and accuracy on this machine")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument(
@@ -114,6 +119,28 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_check_config(args: argparse.Namespace) -> int:
+    from companion.planner.fuzzy import load_fuzzy_config  # noqa: PLC0415
+    from companion.scenario.models import load_scenario  # noqa: PLC0415
+    from companion.settings import load_companion_config  # noqa: PLC0415
+
+    cfg = load_companion_config(args.file)
+    scenario = load_scenario(cfg.mission.scenario)
+    load_fuzzy_config(scenario.planner.fuzzy_path())
+    ep = cfg.link.parsed_endpoint()
+    print(f"configuration OK: {args.file or 'configs/companion.toml'}")
+    print(f"  link      {ep} as {cfg.link.system_id}/{cfg.link.component_id}")
+    print(
+        f"  mission   scenario {scenario.name}: {scenario.path.kind} path, "
+        f"{len(scenario.obstacles)} configured obstacles, planner {scenario.planner.kind}"
+    )
+    print(
+        f"  mqtt      {'on ' + cfg.mqtt.url + ' ' + cfg.mqtt.topic if cfg.mqtt.enabled else 'off'}"
+    )
+    print(f"  record    {cfg.record.tlog or 'off'}")
+    return EXIT_OK
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -121,6 +148,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_sim(args)
         if args.command == "bench":
             return _cmd_bench(args)
+        if args.command == "check-config":
+            return _cmd_check_config(args)
     except ConfigError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
