@@ -87,7 +87,7 @@ class LockstepClient:
         asked = False
         codec = self._codec
         vx, vy, vz = self._vel
-        answer = build_message(
+        answer: Any = build_message(  # fields are set on it below: Any at the boundary
             "SET_POSITION_TARGET_LOCAL_NED",
             time_boot_ms=0,
             target_system=1,
