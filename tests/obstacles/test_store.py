@@ -212,7 +212,7 @@ def test_feed_lost_detection() -> None:
 
 
 def test_snapshot_cost_when_unchanged() -> None:
-    """Measured, not asserted tightly (speed is a benchmark's job): printed with -s."""
+    """Measured and printed (-s), not asserted: speed is a benchmark's job (DESIGN.md)."""
     s = store(max_obstacles=1000)
     s.set_static([ob(f"s{i}", float(i)) for i in range(20)])
     s.upsert("m", [ob(f"d{i}", float(i)) for i in range(200)], 0.0, ttl_s=1e3)
@@ -228,7 +228,7 @@ def test_snapshot_cost_when_unchanged() -> None:
         s.snapshot(i * 1e-3)
     rebuild_us = (time.perf_counter() - t0) / 200 * 1e6
     print(f"snapshot unchanged: {per_call_us:.2f} us; upsert 1 + rebuild 220: {rebuild_us:.0f} us")
-    assert per_call_us < 50.0  # generous: a loaded CI machine must not fail this
+    assert s.stats.rebuilds == 201  # the unchanged calls were served from the cache
 
 
 ids = st.sampled_from([f"o{i}" for i in range(12)])
