@@ -37,8 +37,10 @@ and turns every message into obstacles in an
   ``connect_failures``, ``disconnects``, ``connected``, ``last_error``. While no broker
   is there nothing is written to the store, so its obstacles expire by their TTL and the
   daemon sees the source fall silent (``store.feed_lost``).
-* **Bounded.** aiomqtt's incoming queue holds at most ``max_queued_messages`` (older ones
-  are dropped by paho/aiomqtt when it is full); a payload is at most 1 MiB
+* **Bounded.** aiomqtt's incoming queue holds at most ``max_queued_messages``; when it is
+  full aiomqtt discards the *arriving* message (and logs it; it is not in these counters).
+  Each message is handled synchronously as it is taken, so the queue only fills when the
+  event loop is starved. A payload is at most 1 MiB
   (``decode_payload`` refuses more before parsing).
 * **Stopping.** Cancel the task. A connection attempt in progress is let finish (aiomqtt
   connects in an executor thread) and then closed, as is a failed attempt's socket; a live
