@@ -62,8 +62,13 @@ Rules this file keeps:
   again by itself. Re-engagement means one of two things: the pilot (or GCS) switches the
   autopilot back to OFFBOARD/GUIDED -- the machine follows it, airborne and armed -- or the
   daemon calls :meth:`resume` (an operator's explicit request), which runs the sequence
-  again. On PX4 a pilot's switch back to OFFBOARD is refused once the setpoints are older than
-  COM_OF_LOSS_T (they stop in HELD), so after a longer hold :meth:`resume` is the way back.
+  again. PX4 refuses a switch to OFFBOARD without fresh setpoints, so while HELD on PX4 the
+  machine keeps BRAKE_HOLD setpoints flowing (:meth:`keepalive`, ``px4_keepalive_in_held``):
+  PX4 ignores them outside OFFBOARD, and when the pilot switches back the vehicle brakes and
+  holds until the next HEARTBEAT shows OFFBOARD and the planner's setpoints resume. With the
+  keep-alive off, :meth:`resume` is the only way back on PX4.
+* The daemon calls :meth:`setpoint` every control tick with the planner's setpoint; it
+  returns the message queued (the setpoint, a BRAKE_HOLD in its place, or None).
 """
 
 from __future__ import annotations
@@ -547,7 +552,7 @@ class Engagement:
         if s is EngageState.HELD:
             if v.in_companion_mode and v.armed and v.airborne:
                 self._flags.mode = True
-                self._goto(EngageState.ENGAGED, now_s, "re-engaged: the pilot chose the mode")
+                self._goto(EngageState.ENGAGED, now_s, "re-engaged: back in the companion's mode")
             return
         if s is EngageState.CONFIGURING:
             if all(st.acked or st.refused for st in self._streams.values()):

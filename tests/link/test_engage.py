@@ -580,3 +580,40 @@ def test_config_rejects_unknown_messages_and_bad_rates():
         EngageConfig(telemetry_rates_hz={"NOPE": 1.0})
     with pytest.raises(ValueError, match="must be in"):
         EngageConfig(telemetry_rates_hz={"ATTITUDE": 0.0})
+
+
+def test_link_loss_while_engaged_holds_and_comes_back():
+    lost = [False]
+
+    def drop(direction: str, msg: MavMessage) -> bool:
+        return direction == "down" and lost[0]
+
+    lp = apm(drop=drop)
+    lp.run_until(lambda: lp.eng.engaged, 40.0)
+    lost[0] = True
+    lp.run_until(lambda: lp.eng.state is S.HELD, 4.0)
+    assert "HEARTBEAT lost" in lp.eng.reason
+    assert not lp.eng.should_stream()
+    n_req = len(lp.sent("COMMAND_LONG", 511))
+    lost[0] = False
+    # still in GUIDED, armed, in the air: the companion follows the vehicle's mode again
+    lp.run_until(lambda: lp.eng.engaged, 3.0)
+    assert len(lp.sent("COMMAND_LONG", 511)) > n_req  # telemetry asked for again
+
+
+def test_link_loss_before_engagement_starts_over():
+    lost = [False]
+
+    def drop(direction: str, msg: MavMessage) -> bool:
+        return direction == "down" and lost[0]
+
+    lp = px4(EngageConfig(), drop)
+    lp.run(6.0)
+    assert lp.eng.state is S.WAITING_PILOT
+    lost[0] = True
+    lp.run(4.0)
+    assert lp.eng.state is S.DISCOVERING
+    lost[0] = False
+    lp.run(2.0)
+    assert lp.eng.state is S.WAITING_PILOT
+    assert S.CONFIGURING in lp.states[3:]
