@@ -48,6 +48,18 @@ def _parser() -> argparse.ArgumentParser:
     )
     sim.add_argument("--json", action="store_true", help="one JSON object on stdout")
 
+    run = sub.add_parser("run", help="the daemon: fly the mission through the autopilot")
+    run.add_argument("--config", help="TOML file (default: configs/companion.toml)")
+
+    demo = sub.add_parser(
+        "demo", help="sim-bridge and the companion in lockstep over loopback UDP: the whole loop"
+    )
+    demo.add_argument("--scenario", default="paper", help="name or file (default: paper)")
+    demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    demo.add_argument("--personality", choices=("px4", "ardupilot"), default="px4")
+    demo.add_argument("--mqtt", default="mqtt://127.0.0.1:1883", help="broker for the movers")
+    demo.add_argument("--json", action="store_true", help="one JSON object on stdout")
+
     check = sub.add_parser(
         "check-config", help="validate a daemon configuration file (and what it refers to)"
     )
@@ -119,6 +131,80 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_run(args: argparse.Namespace) -> int:
+    import asyncio  # noqa: PLC0415
+    import contextlib  # noqa: PLC0415
+    import logging  # noqa: PLC0415
+    import signal  # noqa: PLC0415
+
+    from companion.service import CompanionService  # noqa: PLC0415
+    from companion.settings import load_companion_config  # noqa: PLC0415
+
+    cfg = load_companion_config(args.config)
+    logging.basicConfig(
+        level=cfg.log.level.upper(),
+        format=(
+            '{"t": "%(asctime)s", "level": "%(levelname)s", "msg": "%(message)s"}'
+            if cfg.log.format == "json"
+            else "%(asctime)s %(levelname)s %(name)s: %(message)s"
+        ),
+        stream=sys.stderr,
+    )
+    service = CompanionService(cfg)
+
+    async def main() -> None:
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError):
+                loop.add_signal_handler(sig, stop.set)
+        stats = await service.run(stop)
+        logging.getLogger("companion").info(
+            "stopped: %d messages in, %d plans, %d setpoints sent",
+            stats.messages_in,
+            stats.plans,
+            stats.setpoints_sent,
+        )
+
+    asyncio.run(main())
+    return EXIT_OK
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from pathlib import Path  # noqa: PLC0415
+
+    from companion.demo import run_demo  # noqa: PLC0415
+
+    m = run_demo(
+        scenario=args.scenario,
+        out_dir=Path(args.out),
+        personality=args.personality,
+        mqtt_url=args.mqtt,
+    )
+    if args.json:
+        print(json.dumps(m))
+    else:
+        print(
+            f"demo {m['scenario']} ({m['personality']}, obstacles via {m['obstacle_source']}): "
+            f"{args.out}/flight.tlog, {args.out}/metrics.json"
+        )
+        for key in (
+            "completed",
+            "collisions",
+            "min_clearance_m",
+            "tracking_rms_m",
+            "max_speed_mps",
+            "max_tilt_deg",
+            "limit_violations",
+            "setpoints_sent",
+            "setpoint_rate_hz",
+            "duration_s",
+            "wall_s",
+        ):
+            print(f"  {key:28} {m[key]}")
+    return EXIT_OK if m["completed"] and m["collisions"] == 0 else EXIT_FAILED
+
+
 def _cmd_check_config(args: argparse.Namespace) -> int:
     from companion.planner.fuzzy import load_fuzzy_config  # noqa: PLC0415
     from companion.scenario.models import load_scenario  # noqa: PLC0415
@@ -150,6 +236,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_bench(args)
         if args.command == "check-config":
             return _cmd_check_config(args)
+        if args.command == "run":
+            return _cmd_run(args)
+        if args.command == "demo":
+            return _cmd_demo(args)
     except ConfigError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -2,6 +2,7 @@
 environment.
 
 Sections (each its own model, ``extra="forbid"``): ``[link]`` the MAVLink connection,
+``[engage]`` how the companion takes control (arming and takeoff only when allowed),
 ``[mission]`` what to fly (a scenario file: nominal path, workspace, static obstacles,
 limits, planner), ``[obstacles]`` how obstacle reports become obstacles, ``[mqtt]`` the
 obstacle feed, ``[record]`` the tlog, ``[failsafe]`` the stale-input rules, ``[log]``.
@@ -28,6 +29,7 @@ from pydantic import Field, SecretStr, field_validator
 from companion.config import StrictModel, config_dir, read_toml, validate_model
 from companion.errors import ConfigError
 from companion.link.endpoints import Endpoint
+from companion.link.engage import EngageConfig
 
 __all__ = [
     "ENV_PREFIX",
@@ -122,6 +124,10 @@ class LogConfig(StrictModel):
 
 class CompanionConfig(StrictModel):
     link: LinkConfig = LinkConfig()
+    engage: EngageConfig = Field(
+        default_factory=EngageConfig,
+        description="engagement: arming/takeoff permissions, telemetry rates, retries",
+    )
     mission: MissionConfig = MissionConfig()
     obstacles: ObstaclesConfig = ObstaclesConfig()
     mqtt: MqttConfig = MqttConfig()

@@ -1,0 +1,219 @@
+"""``companion demo``: sim-bridge and the companion as two processes, MAVLink over loopback
+UDP in lockstep, flying a scenario; then the flight's metrics from its tlog alone.
+
+Steps: write a companion configuration into ``DIR`` (link ``udpin`` on a free loopback
+port, arming and takeoff allowed, tlog ``DIR/flight.tlog``, MQTT on when a broker answers
+at the URL), start ``companion run`` and wait until it listens, start ``sim-bridge
+--lockstep`` (its movers published on MQTT too when the broker is there), wait for the
+scenario's duration of simulated time, stop the companion with SIGTERM, and compute
+``DIR/metrics.json`` from the tlog: the vehicle's positions and attitude as the autopilot
+reported them, the setpoints the companion sent, and the scenario's obstacles moved to
+each position's time (the same definitions as ``companion sim --json``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.io.tlog import LINK_SENT, iter_tlog
+from companion.link.codec import MavlinkCodec
+from companion.planner.paths import build_path
+from companion.planner.types import Setpoint
+from companion.scenario.metrics import FlightMetrics
+from companion.scenario.models import Scenario, load_scenario, resolve_scenario_path
+from companion.scenario.world import World
+
+__all__ = ["broker_reachable", "metrics_from_tlog", "run_demo"]
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _port_bound(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
+
+
+def broker_reachable(url: str, timeout_s: float = 1.0) -> bool:
+    """Does something accept TCP at the broker URL's host and port?"""
+    from sim_bridge.io.mqtt import parse_broker_url  # noqa: PLC0415
+
+    b = parse_broker_url(url)
+    try:
+        with socket.create_connection((b.host, b.port), timeout=timeout_s):
+            return True
+    except OSError:
+        return False
+
+
+def metrics_from_tlog(path: Path, scenario: Scenario, vehicle_radius_m: float) -> dict[str, Any]:
+    """The flight's metrics from its tlog and scenario (see :mod:`companion.scenario.metrics`)."""
+    codec = MavlinkCodec(system_id=250, component_id=250)
+    world = World(scenario.obstacles, scenario.workspace)
+    metrics = FlightMetrics(
+        tuple(o.id for o in scenario.obstacles),
+        scenario.limits,
+        scenario.workspace,
+        vehicle_radius_m,
+    )
+    end = build_path(scenario.path).end_point
+    sent = 0
+    first_sp_us: int | None = None
+    last_sp_us = 0
+    tilt = 0.0
+    last_v: np.ndarray | None = None
+    last_t = -1.0
+    last_sp = Setpoint(0.0, np.zeros(3), np.zeros(3))
+    track_e = 0.0
+    completed = False
+    t_end = 0.0
+    for rec in iter_tlog(path):
+        msg = codec.receive_frame(rec.frame)
+        if msg is None:
+            continue
+        name = msg.get_type()
+        if rec.link == LINK_SENT:
+            if name == "SET_POSITION_TARGET_LOCAL_NED":
+                sent += 1
+                stamp_us = int(msg.time_boot_ms) * 1000  # the vehicle's (simulated) clock
+                first_sp_us = stamp_us if first_sp_us is None else first_sp_us
+                last_sp_us = stamp_us
+                vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+                acc = np.array([msg.afx, msg.afy, msg.afz], dtype=np.float64)
+                acc[~np.isfinite(acc)] = 0.0
+                last_sp = Setpoint(msg.time_boot_ms / 1000.0, vel, acc)
+            elif name == "NAMED_VALUE_FLOAT" and msg.name == "FPID_EM":
+                track_e = float(msg.value)
+            continue
+        if name == "ATTITUDE":
+            tilt = math.acos(max(-1.0, min(1.0, math.cos(msg.roll) * math.cos(msg.pitch))))
+        elif name == "LOCAL_POSITION_NED":
+            t = msg.time_boot_ms / 1000.0
+            if t <= last_t:
+                continue
+            p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+            v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+            a = np.zeros(3) if last_v is None else (v - last_v) / (t - last_t)
+            world.advance_to(t)
+            if sent:  # the flight: from the first setpoint on
+                metrics.record(t, p, v, a, tilt, world.snapshot(), last_sp, track_e)
+                if math.dist(p.tolist(), end) <= scenario.goal_tolerance_m:
+                    completed = True
+            last_v, last_t, t_end = v, t, t
+    out: dict[str, Any] = {
+        "scenario": scenario.name,
+        "planner": scenario.planner.kind,
+        "duration_s": round(t_end, 3),
+        "completed": completed,
+    }
+    out.update(metrics.summary())
+    span_s = (last_sp_us - first_sp_us) / 1e6 if first_sp_us is not None else 0.0
+    out["setpoints_sent"] = sent
+    out["setpoint_rate_hz"] = round(sent / span_s, 2) if span_s > 0 else 0.0
+    return out
+
+
+def run_demo(
+    *,
+    scenario: str,
+    out_dir: Path,
+    personality: str = "px4",
+    mqtt_url: str = "mqtt://127.0.0.1:1883",
+    timeout_s: float | None = None,
+) -> dict[str, Any]:
+    sc_path = resolve_scenario_path(scenario).resolve()
+    sc = load_scenario(sc_path)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tlog = out_dir / "flight.tlog"
+    tlog.unlink(missing_ok=True)
+    port = _free_udp_port()
+    use_mqtt = broker_reachable(mqtt_url)
+    cfg = out_dir / "companion.toml"
+    cfg.write_text(
+        "\n".join(
+            [
+                "[link]",
+                f'endpoint = "udpin:127.0.0.1:{port}"',
+                "[mission]",
+                f"scenario = {json.dumps(str(sc_path))}",
+                "[engage]",
+                "allow_arm = true",
+                "allow_takeoff = true",
+                "[mqtt]",
+                f"enabled = {'true' if use_mqtt else 'false'}",
+                f'url = "{mqtt_url}"',
+                "[record]",
+                f"tlog = {json.dumps(str(tlog))}",
+                "",
+            ]
+        )
+    )
+    t0 = time.perf_counter()
+    with (out_dir / "companion.log").open("wb") as clog:
+        comp = subprocess.Popen(  # noqa: S603 - our own interpreter and module
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg)],
+            stdout=clog,
+            stderr=subprocess.STDOUT,
+        )
+        try:
+            deadline = time.monotonic() + 30.0
+            while not _port_bound(port):
+                if comp.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"the companion did not start: see {out_dir}/companion.log")
+                time.sleep(0.05)
+            cmd = [
+                sys.executable,
+                "-m",
+                "sim_bridge.cli",
+                "--scenario",
+                str(sc_path),
+                "--personality",
+                personality,
+                "--lockstep",
+                "--duration",
+                str(sc.duration_s),
+                "--endpoint",
+                f"udpout:127.0.0.1:{port}",
+                "--stats",
+            ]
+            if use_mqtt:
+                cmd += ["--mqtt", mqtt_url]
+            limit = timeout_s if timeout_s is not None else 120.0 + sc.duration_s / 5.0
+            sim = subprocess.run(  # noqa: S603
+                cmd, capture_output=True, text=True, timeout=limit, check=False
+            )
+            (out_dir / "sim_bridge.log").write_text(sim.stderr)
+        finally:
+            comp.terminate()
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                comp.wait(15)
+            if comp.poll() is None:
+                comp.kill()
+    wall = time.perf_counter() - t0
+    metrics = metrics_from_tlog(tlog, sc, sc.planner.vehicle_radius_m)
+    metrics["wall_s"] = round(wall, 2)
+    metrics["obstacle_source"] = "mqtt" if use_mqtt else "mavlink"
+    metrics["personality"] = personality
+    metrics["companion_exit_code"] = comp.returncode
+    metrics["sim_bridge_exit_code"] = sim.returncode
+    with contextlib.suppress(json.JSONDecodeError):
+        metrics["sim_bridge"] = json.loads(sim.stdout or "{}")
+    (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    return metrics

@@ -1,0 +1,310 @@
+"""The companion daemon: one ``asyncio.TaskGroup`` wiring link, engagement, planner,
+obstacles and recorder (the edges are thin; the logic is in the pure modules).
+
+Theory of operation
+-------------------
+Tasks (named): ``rx`` takes every received message into the engagement machine (which
+keeps the vehicle state with the age of every part) and the obstacle parser, and wakes the
+control loop on each fresh LOCAL_POSITION_NED; ``control`` plans once per fresh position,
+or at least ``min_rate_hz`` by the wall clock (the watchdog: a stale position then brakes
+and holds), ticks the engagement machine, and sends what it queued (heartbeat, telemetry
+requests, mode and arming commands, setpoints); ``mqtt`` feeds the obstacle store when a
+broker is configured; ``stop`` ends everything on SIGINT/SIGTERM.
+
+Pacing follows the vehicle: each setpoint is stamped with the ``time_boot_ms`` of the
+position it was planned from, and the planner steps in the vehicle's time, so the daemon
+follows a SITL faster than real time, and sim-bridge's lockstep (it waits for that stamp).
+The planner's state of mind (k_a, k_b, zeta, e, de) goes out after every plan as
+NAMED_VALUE_FLOAT stamped the same way: a ground station can plot it, the tlog keeps it,
+and in lockstep it is the answer even while the companion is not commanding.
+
+Recording: every frame in and out (the transport's raw hook) goes to the tlog with the
+wall-clock time, MAVProxy's link bits 0 (received) / 3 (sent); flushed at least every
+``flush_interval_s`` so a kill loses at most that.
+
+Stopping: SIGTERM/SIGINT -> brake (zero velocity, sent while we were streaming), stop
+streaming, flush and close the tlog, exit 0.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from companion.control import ControlLoop, Decision
+from companion.geo import ned_to_global
+from companion.io import Direction, open_link
+from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
+from companion.io.systemd import Notifier
+from companion.io.tlog import LINK_RECEIVED, LINK_SENT, TlogWriter
+from companion.link.codec import MavlinkCodec, build_message, signing_timestamp_from_unix
+from companion.link.engage import Engagement
+from companion.link.vehicle import Part
+from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
+from companion.obstacles.store import ObstacleStore
+from companion.planner.types import ObstacleSet
+from companion.scenario.models import load_scenario
+from companion.settings import CompanionConfig
+from companion.sim.runner import build_planner
+
+__all__ = ["CompanionService", "ServiceStats"]
+
+logger = logging.getLogger("companion")
+
+MSG_LOCAL_POSITION_NED = 32
+OBSTACLE_MESSAGES = frozenset({11037, 330, 246})  # OBSTACLE_DISTANCE_3D, _DISTANCE, ADSB
+FEED_SOURCE_MQTT = "mqtt"
+FEED_SOURCE_MAVLINK = "mavlink"
+
+
+@dataclass(slots=True)
+class ServiceStats:
+    messages_in: int = 0
+    plans: int = 0
+    setpoints_sent: int = 0
+    brakes: int = 0
+    watchdog_wakeups: int = 0
+    engage_events: list[str] = field(default_factory=list)
+
+
+def _read_key(path: Any) -> bytes:
+    raw = path.read_bytes()
+    if len(raw) == 32:
+        return bytes(raw)
+    return bytes.fromhex(raw.decode().strip())
+
+
+class CompanionService:
+    def __init__(
+        self,
+        config: CompanionConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+        notifier: Notifier | None = None,
+    ) -> None:
+        self.config = config
+        self.scenario = load_scenario(config.mission.scenario)
+        self.planner = build_planner(self.scenario)
+        self.control = ControlLoop(self.planner, config.failsafe)
+        lk = config.link
+        self.engage = Engagement(
+            config.engage,
+            companion_system_id=lk.system_id,
+            companion_component_id=lk.component_id,
+        )
+        start_alt = -self.planner.path.sample(0.0)[0][2]
+        if 0 < start_alt <= 120:
+            self.engage.set_takeoff_altitude(start_alt)
+        ob = config.obstacles
+        self.store = ObstacleStore(default_ttl_s=ob.default_ttl_s, max_obstacles=ob.max_obstacles)
+        self.store.set_static(o for o in self.scenario.obstacles if o.motion is None)
+        self.store.expect_moving(any(o.motion is not None for o in self.scenario.obstacles))
+        self.obstacle_parser = MavlinkObstacleParser(
+            config=MavlinkObstacleConfig(
+                point_radius_m=ob.mavlink_point_radius_m,
+                adsb_radius_by_emitter_m={"uav": ob.adsb_radius_m},
+            )
+        )
+        key = _read_key(lk.signing_key_file) if lk.signing_key_file else None
+        self.codec = MavlinkCodec(
+            system_id=lk.system_id,
+            component_id=lk.component_id,
+            signing_key=key,
+            timestamp_source=(
+                (lambda: signing_timestamp_from_unix(wall_clock())) if key is not None else None
+            ),
+        )
+        self._clock = clock
+        self._wall = wall_clock
+        self.notifier = notifier or Notifier()
+        self.stats = ServiceStats()
+        self.tlog: TlogWriter | None = None
+        self._wake = asyncio.Event()
+        self._was_streaming = False
+        self._extra: list[Any] = []  # diagnostics, sent after the engagement's messages
+        self._mqtt_task: asyncio.Task[None] | None = None
+        self.mqtt: MqttObstacleSubscriber | None = None
+
+    # ------------------------------------------------------------------ edges
+    def _record(self, direction: Direction, frame: bytes) -> None:
+        if self.tlog is None:
+            return
+        link = LINK_RECEIVED if direction is Direction.IN else LINK_SENT
+        self.tlog.write(int(self._wall() * 1e6), frame, link=link)
+
+    async def run(self, stop: asyncio.Event) -> ServiceStats:
+        cfg = self.config
+        if cfg.record.tlog is not None:
+            self.tlog = TlogWriter(
+                path=cfg.record.tlog,
+                append=True,
+                flush_interval_us=round(cfg.record.flush_interval_s * 1e6),
+            ).open()
+        link = open_link(
+            cfg.link.parsed_endpoint(), self.codec, raw_hook=self._record, queue_size=2000
+        )
+        try:
+            async with link:
+                self.notifier.ready(f"link {cfg.link.endpoint}")
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self._rx(link, stop), name="companion rx")
+                    tg.create_task(self._control(link, stop), name="companion control")
+                    tg.create_task(self._stopper(stop), name="companion stop")
+                    mqtt_task = None
+                    if cfg.mqtt.enabled:
+                        mqtt_task = tg.create_task(
+                            self._mqtt_subscriber().run(self.store, self._clock),
+                            name="companion mqtt",
+                        )
+                    self._mqtt_task = mqtt_task
+        finally:
+            self.notifier.stopping()
+            if self.tlog is not None:
+                self.tlog.close()
+        return self.stats
+
+    async def _stopper(self, stop: asyncio.Event) -> None:
+        await stop.wait()
+        self._wake.set()
+        await asyncio.sleep(0)
+        if self._mqtt_task is not None:
+            self._mqtt_task.cancel()
+
+    def _mqtt_subscriber(self) -> MqttObstacleSubscriber:
+        m = self.config.mqtt
+        self.mqtt = MqttObstacleSubscriber(
+            config=MqttSubscriberConfig(
+                url=m.url,
+                topic=m.topic,
+                qos=m.qos,
+                username=m.username,
+                password=m.password,
+                ca_file=m.ca_file,
+                client_id=m.client_id,
+                default_ttl_s=self.config.obstacles.default_ttl_s,
+                source=FEED_SOURCE_MQTT,
+            )
+        )
+        return self.mqtt
+
+    async def _rx(self, link: Any, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            try:
+                async with asyncio.timeout(0.2):
+                    msg = await link.receive()
+            except TimeoutError:
+                continue
+            now = self._clock()
+            self.stats.messages_in += 1
+            self.engage.handle(msg, now)
+            mid = msg.get_msgId()
+            if mid == MSG_LOCAL_POSITION_NED:
+                self._wake.set()
+            elif mid in OBSTACLE_MESSAGES:
+                self._obstacle_message(msg, now)
+
+    def _obstacle_message(self, msg: Any, now: float) -> None:
+        """OBSTACLE_DISTANCE(_3D) and ADSB_VEHICLE into the store (bad ones are counted)."""
+        v = self.engage.vehicle
+        pose = None
+        if v.local is not None:
+            r, p, y = v.attitude_rad or (0.0, 0.0, 0.0)
+            pose = VehiclePose.from_euler(v.local.position_ned_m, r, p, y)
+        origin = None
+        if v.home is not None:
+            # the parser converts around a WGS-84 point: give it the local origin's, so the
+            # obstacles land in the same LOCAL_NED frame as the vehicle
+            hx, hy, hz = v.home.position_ned_m
+            origin = ned_to_global(
+                -hx,
+                -hy,
+                -hz,
+                v.home.latitude_deg,
+                v.home.longitude_deg,
+                v.home.altitude_amsl_m,
+            )
+        update = self.obstacle_parser.parse(msg, pose=pose, home_wgs84=origin)
+        if update is not None and update.obstacles.count:
+            self.store.upsert(FEED_SOURCE_MAVLINK, update.obstacles, now, scan=update.scan)
+
+    async def _control(self, link: Any, stop: asyncio.Event) -> None:
+        period = 1.0 / self.config.failsafe.min_rate_hz
+        next_watchdog = 0.0
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(period):
+                    await self._wake.wait()
+            self._wake.clear()
+            if stop.is_set():
+                break
+            now = self._clock()
+            self._step(now)
+            out = self.engage.drain()
+            out.extend(self._extra)
+            self._extra.clear()
+            link.send_batch_nowait(out)
+            if self.tlog is not None:
+                self.tlog.maybe_flush(int(self._wall() * 1e6))
+            if self.notifier.watchdog_interval_s is not None and now >= next_watchdog:
+                self.notifier.watchdog()
+                next_watchdog = now + self.notifier.watchdog_interval_s
+        # stopping: brake, so the vehicle holds instead of flying the last setpoint
+        if self._was_streaming and self.engage.should_stream():
+            now = self._clock()
+            d = self.control.decide(None, float("inf"), ObstacleSet.empty(), feed_lost=False)
+            stamp = self.engage.vehicle.local.time_boot_ms if self.engage.vehicle.local else 0
+            for _ in range(3):
+                self.engage.setpoint(d.setpoint, stamp, now)
+            link.send_batch_nowait(self.engage.drain())
+            self.stats.brakes += 1
+
+    def _step(self, now: float) -> None:
+        eng = self.engage
+        eng.tick(now)
+        for ev in eng.drain_events():
+            text = str(ev)
+            self.stats.engage_events.append(text)
+            logger.info("engage: %s", text)
+        v = eng.vehicle
+        age = v.age_s(Part.LOCAL_POSITION, now)
+        state = v.to_vehicle_state(now)
+        self.store.expire(now)
+        obstacles = self.store.snapshot(now)
+        stale = self.config.failsafe.obstacle_feed_stale_s
+        feed_lost = self.store.moving_expected and all(
+            self.store.feed_lost(src, now, stale) for src in (FEED_SOURCE_MQTT, FEED_SOURCE_MAVLINK)
+        )
+        d = self.control.decide(state, age, obstacles, feed_lost=feed_lost)
+        self.stats.plans += 1
+        if eng.should_stream() and eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
+            self.stats.setpoints_sent += 1
+            self._was_streaming = True
+        if state is not None:
+            self._diagnostics(d)
+
+    def _diagnostics(self, d: Decision) -> None:
+        g = self.planner.diagnostics
+        for name, value in (
+            ("FPID_KA", g.k_a),
+            ("FPID_KB", g.k_b),
+            ("FPID_ZETA", g.zeta),
+            ("FPID_E", g.e_norm),
+            ("FPID_DE", g.de_norm),
+            ("FPID_EM", g.e_m),
+        ):
+            v = float(value)
+            self._extra.append(
+                build_message(
+                    "NAMED_VALUE_FLOAT",
+                    time_boot_ms=d.time_boot_ms,
+                    name=name,
+                    value=v if math.isfinite(v) else 0.0,  # NaN before the first plan
+                )
+            )

@@ -1,0 +1,47 @@
+"""`companion demo`: sim-bridge and the companion as two processes, lockstep over loopback
+UDP; the flight record and its metrics come out (a smoke test of the whole loop)."""
+
+from __future__ import annotations
+
+import json
+import socket
+
+from companion.cli import main
+from companion.io.tlog import iter_tlog
+
+
+def closed_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys):
+    out = tmp_path / "demo"
+    rc = main(
+        [
+            "demo",
+            "--scenario",
+            "crossing",
+            "--out",
+            str(out),
+            "--json",
+            "--mqtt",
+            f"mqtt://127.0.0.1:{closed_tcp_port()}",  # no broker: obstacles on MAVLink
+        ]
+    )
+    m = json.loads(capsys.readouterr().out)
+    assert rc in (0, 1)
+    assert rc == (0 if m["completed"] and m["collisions"] == 0 else 1)
+    assert m["obstacle_source"] == "mavlink"
+    assert m["companion_exit_code"] == 0  # SIGTERM: clean stop
+    assert m["sim_bridge_exit_code"] == 0
+    assert m["sim_bridge"]["lockstep_frames"] > 1000  # it really ran in lockstep
+    assert m["setpoints_sent"] > 1000
+    assert 40 <= m["setpoint_rate_hz"] <= 60  # one per 50 Hz position, in simulated time
+    assert m["limit_violations"] == 0
+    assert json.loads((out / "metrics.json").read_text()) == m
+    names = set()
+    for rec in iter_tlog(out / "flight.tlog"):
+        names.add(rec.frame[7] if rec.frame[0] == 0xFD else rec.frame[5])
+    assert {0, 32, 84, 251} <= names  # HEARTBEAT, LOCAL_POSITION_NED, setpoints, gains
