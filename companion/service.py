@@ -40,6 +40,7 @@ from typing import Any
 from companion.control import ControlLoop, Decision
 from companion.geo import ned_to_global
 from companion.io import Direction, open_link
+from companion.io.keys import read_signing_key
 from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
 from companion.io.systemd import Notifier
 from companion.io.tlog import LINK_RECEIVED, LINK_SENT, TlogWriter
@@ -71,13 +72,6 @@ class ServiceStats:
     brakes: int = 0
     watchdog_wakeups: int = 0
     engage_events: list[str] = field(default_factory=list)
-
-
-def _read_key(path: Any) -> bytes:
-    raw = path.read_bytes()
-    if len(raw) == 32:
-        return bytes(raw)
-    return bytes.fromhex(raw.decode().strip())
 
 
 class CompanionService:
@@ -112,7 +106,7 @@ class CompanionService:
                 adsb_radius_by_emitter_m={"uav": ob.adsb_radius_m},
             )
         )
-        key = _read_key(lk.signing_key_file) if lk.signing_key_file else None
+        key = read_signing_key(lk.signing_key_file) if lk.signing_key_file else None
         self.codec = MavlinkCodec(
             system_id=lk.system_id,
             component_id=lk.component_id,

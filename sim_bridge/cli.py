@@ -17,6 +17,7 @@ from typing import Any
 
 from companion.config import load_toml_model, validate_model
 from companion.errors import ConfigError
+from companion.io.keys import read_signing_key
 from companion.link.endpoints import Endpoint, EndpointError
 
 __all__ = ["main"]
@@ -49,23 +50,6 @@ def _parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _read_key(path: Path) -> str:
-    try:
-        raw = path.read_bytes()
-    except OSError as exc:
-        raise ConfigError(str(path), [f"cannot read the signing key: {exc.strerror}"]) from None
-    text = raw.strip()
-    if len(raw) == 32:
-        return raw.hex()
-    try:
-        key = bytes.fromhex(text.decode())
-    except (UnicodeDecodeError, ValueError):
-        key = b""
-    if len(key) != 32:
-        raise ConfigError(str(path), ["signing key: must be 32 bytes (raw) or 64 hex digits"])
-    return key.hex()
-
-
 def _config(args: argparse.Namespace) -> Any:
     from sim_bridge.server import ServerConfig  # noqa: PLC0415
 
@@ -90,7 +74,7 @@ def _config(args: argparse.Namespace) -> Any:
     if args.mqtt:
         data["mqtt"] = {**(data.get("mqtt") or {}), "url": args.mqtt}
     if args.signing_key:
-        data["session"]["signing_key_hex"] = _read_key(args.signing_key)
+        data["session"]["signing_key_hex"] = read_signing_key(args.signing_key).hex()
     return validate_model(ServerConfig, data, "command line")
 
 
