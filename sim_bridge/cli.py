@@ -72,7 +72,10 @@ def _config(args: argparse.Namespace) -> Any:
     if args.personality:
         data["session"]["personality"] = args.personality
     if args.mqtt:
-        data["mqtt"] = {**(data.get("mqtt") or {}), "url": args.mqtt}
+        # the broadcaster already schedules the payloads in simulated time (10 Hz by
+        # default); the publisher's wall-clock cap must not thin them out when sim-bridge
+        # runs faster than real time
+        data["mqtt"] = {"rate_hz": 1000.0, **(data.get("mqtt") or {}), "url": args.mqtt}
     if args.signing_key:
         data["session"]["signing_key_hex"] = read_signing_key(args.signing_key).hex()
     return validate_model(ServerConfig, data, "command line")

@@ -455,7 +455,12 @@ class MqttPublisher:
         assert ready is not None
         period = 1.0 / cfg.rate_hz
         next_s = -math.inf
+        me = asyncio.current_task()
         while True:
+            # aiomqtt's publish can swallow a cancellation that lands inside it; a task that
+            # was asked to stop must not go back to waiting for the next payload
+            if me is not None and me.cancelling():
+                raise asyncio.CancelledError
             await ready.wait()
             now = time.monotonic()
             if now < next_s:

@@ -79,3 +79,35 @@ async def test_obstacles_on_mavlink_and_mqtt(mqtt_broker):
     assert (tree.radius_m, tree.half_height_m) == (1.2, 20.0)
     assert [f.seq for f in feeds] == sorted(f.seq for f in feeds)
     assert stats.mqtt["published"] >= 3
+
+
+def test_sim_bridge_with_mqtt_stops_cleanly_when_faster_than_real_time(mqtt_broker):
+    """Regression: a publisher cancelled inside aiomqtt's publish used to hang the exit."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim_bridge.cli",
+            "--speed",
+            "20",
+            "--duration",
+            "30",
+            "--endpoint",
+            "udpout:127.0.0.1:9",
+            "--mqtt",
+            mqtt_broker.url,
+            "--stats",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    import json
+
+    stats = json.loads(proc.stdout)
+    assert stats["mqtt"]["published"] > 200  # every 10 Hz payload of 30 s, not thinned
