@@ -184,7 +184,9 @@ async def serve(
                 while not stop.is_set():
                     if config.duration_s is not None and sess.t_s >= config.duration_s - 1e-9:
                         break
-                    if config.lockstep and sess.lockstep_engaged:
+                    # lockstep needs a position to answer: an autopilot that streams nothing
+                    # until asked (ArduPilot) is paced by the clock until it does
+                    if config.lockstep and sess.lockstep_engaged and sess.lockstep_has_position:
                         limit = (
                             config.lockstep_start_timeout_s if first else config.lockstep_timeout_s
                         )

@@ -230,6 +230,11 @@ class SitlSession:
         """A lockstep peer has answered a position with a stamped setpoint at least once."""
         return self._lock.engaged
 
+    @property
+    def lockstep_has_position(self) -> bool:
+        """Has a LOCAL_POSITION_NED gone out on the lockstep link (something to answer)?"""
+        return self._lock.sent_ms >= 0
+
     def engage_lockstep(self) -> None:
         """Wait for answers from the first frame on (the peer listens before we start)."""
         self._lock.engaged = True

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 import socket
 
+import pytest
+
 from companion.cli import main
 from companion.io.tlog import iter_tlog
 
@@ -16,7 +18,8 @@ def closed_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys):
+@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys, personality):
     out = tmp_path / "demo"
     rc = main(
         [
@@ -26,6 +29,8 @@ def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys):
             "--out",
             str(out),
             "--json",
+            "--personality",
+            personality,
             "--mqtt",
             f"mqtt://127.0.0.1:{closed_tcp_port()}",  # no broker: obstacles on MAVLink
         ]
@@ -34,6 +39,7 @@ def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys):
     assert rc in (0, 1)
     assert rc == (0 if m["completed"] and m["collisions"] == 0 else 1)
     assert m["obstacle_source"] == "mavlink"
+    assert m["personality"] == personality
     assert m["companion_exit_code"] == 0  # SIGTERM: clean stop
     assert m["sim_bridge_exit_code"] == 0
     assert m["sim_bridge"]["lockstep_frames"] > 1000  # it really ran in lockstep

@@ -234,7 +234,8 @@ def test_lockstep_gives_bit_identical_telemetry():
     a, out_a = _lockstep_run(6.0)
     b, _out_b = _lockstep_run(6.0)
     assert out_a["stats"].lockstep_timeouts == 0
-    assert out_a["stats"].lockstep_frames == out_a["stats"].frames > 0
+    # every frame after the first position (which goes out in the first frame) in lockstep
+    assert out_a["stats"].lockstep_frames == out_a["stats"].frames - 1 > 0
     assert len(a) >= 290  # one datagram per 20 ms frame, several frames in each
     assert a == b
 
