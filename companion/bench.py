@@ -10,6 +10,7 @@ import math
 import platform
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,6 +20,8 @@ from companion.planner.planner import Planner
 from companion.planner.types import ObstacleSet, VehicleState
 from companion.scenario.models import Scenario, load_scenario
 from companion.sim.runner import build_planner, run_scenario
+
+_PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 __all__ = ["TARGETS", "bench_planner_step", "machine_info", "run_bench"]
 
@@ -159,6 +162,7 @@ def bench_sitl_lockstep(sim_seconds: float, scenario: str = "paper") -> float:
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.DEVNULL,
+            cwd=_PROJECT_ROOT,  # where the packages are, even for an editable install
         )
         res = client.run(round(sim_seconds * 1000))
         wall = time.perf_counter() - t0

@@ -35,6 +35,8 @@ from companion.scenario.world import World
 
 __all__ = ["broker_reachable", "metrics_from_tlog", "run_demo"]
 
+_PROJECT_ROOT = Path(__file__).resolve().parent.parent
+
 
 def _free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
@@ -171,6 +173,7 @@ def run_demo(
             [sys.executable, "-m", "companion.cli", "run", "--config", str(cfg)],
             stdout=clog,
             stderr=subprocess.STDOUT,
+            cwd=_PROJECT_ROOT,
         )
         try:
             deadline = time.monotonic() + 30.0
@@ -197,7 +200,7 @@ def run_demo(
                 cmd += ["--mqtt", mqtt_url]
             limit = timeout_s if timeout_s is not None else 120.0 + sc.duration_s / 5.0
             sim = subprocess.run(  # noqa: S603
-                cmd, capture_output=True, text=True, timeout=limit, check=False
+                cmd, capture_output=True, text=True, timeout=limit, check=False, cwd=_PROJECT_ROOT
             )
             (out_dir / "sim_bridge.log").write_text(sim.stderr)
         finally:

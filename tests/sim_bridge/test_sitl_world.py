@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import socket
 import time
+from pathlib import Path
 
 import aiomqtt
 
@@ -105,6 +106,7 @@ def test_sim_bridge_with_mqtt_stops_cleanly_when_faster_than_real_time(mqtt_brok
         text=True,
         timeout=60,
         check=False,
+        cwd=Path(__file__).resolve().parents[2],
     )
     assert proc.returncode == 0, proc.stderr
     import json
