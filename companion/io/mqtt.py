@@ -56,7 +56,6 @@ both), the topic filter by MQTT's wildcard rules.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
 import ssl
@@ -70,6 +69,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from companion.config import StrictModel
 from companion.errors import CompanionError
+from companion.io.mqtt_client import enter_client, leave_client
 from companion.obstacles.schema import PayloadError, PayloadProblem, decode_payload
 from companion.obstacles.store import ObstacleStore
 from sim_bridge.io.mqtt import DEFAULT_TOPIC, BrokerUrl, backoff_delays, parse_broker_url
@@ -283,7 +283,7 @@ class MqttObstacleSubscriber:
             while True:
                 client = self._new_client()
                 try:
-                    await self._enter(client)
+                    await enter_client(client)
                 except aiomqtt.MqttError as exc:
                     self.stats.connect_failures += 1
                     self._trouble(f"cannot connect to {self.url}: {exc}", clock())
@@ -299,7 +299,7 @@ class MqttObstacleSubscriber:
                         self.stats.connected = False
                         self.stats.disconnects += 1
                         self._notify()
-                        await self._leave(client)
+                        await leave_client(client)
                     self._trouble(f"session with {self.url} ended: {why}", clock())
                 await asyncio.sleep(next(delays))
         finally:
@@ -337,29 +337,6 @@ class MqttObstacleSubscriber:
             raw = payload if isinstance(payload, bytes | bytearray) else str(payload).encode()
             self.handle_payload(store, bytes(raw), clock())
 
-    @staticmethod
-    async def _enter(client: aiomqtt.Client) -> None:
-        """``client.__aenter__``, leaving nothing open when it fails or is cancelled."""
-        attempt = asyncio.ensure_future(client.__aenter__())
-        try:
-            await asyncio.shield(attempt)
-        except asyncio.CancelledError:
-            try:
-                await attempt
-            except aiomqtt.MqttError:
-                _abandon(client)
-            else:
-                await MqttObstacleSubscriber._leave(client)
-            raise
-        except aiomqtt.MqttError:
-            _abandon(client)
-            raise
-
-    @staticmethod
-    async def _leave(client: aiomqtt.Client) -> None:
-        with contextlib.suppress(aiomqtt.MqttError):
-            await client.__aexit__(None, None, None)
-
     def _connected(self) -> None:
         s = self.stats
         if s.connects:
@@ -385,17 +362,3 @@ class MqttObstacleSubscriber:
             s.rejected,
             s.connect_failures,
         )
-
-
-def _abandon(client: aiomqtt.Client) -> None:
-    """Close the socket of a failed connection attempt (aiomqtt 2.5 can leave it open).
-
-    The same workaround as :func:`sim_bridge.io.mqtt._abandon`: paho's ``disconnect()`` on
-    aiomqtt's private ``_client``, reached with ``getattr`` so that a change in aiomqtt
-    costs a leak, never a crash.
-    """
-    paho = getattr(client, "_client", None)
-    disconnect = getattr(paho, "disconnect", None)
-    if callable(disconnect):
-        with contextlib.suppress(Exception):
-            disconnect()

@@ -58,7 +58,6 @@ fragment.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import ipaddress
 import logging
 import math
@@ -75,6 +74,7 @@ import aiomqtt
 from pydantic import Field, SecretStr, field_validator, model_validator
 
 from companion.config import StrictModel
+from companion.io.mqtt_client import enter_client, leave_client
 
 __all__ = [
     "DEFAULT_TOPIC",
@@ -361,7 +361,7 @@ class MqttPublisher:
             while True:
                 client = self._new_client()
                 try:
-                    await self._enter(client)
+                    await enter_client(client)
                 except aiomqtt.MqttError as exc:
                     self.stats.connect_failures += 1
                     self._trouble(f"cannot connect to {self.url}: {exc}")
@@ -377,7 +377,7 @@ class MqttPublisher:
                         self.stats.connected = False
                         self.stats.disconnects += 1
                         self._notify()
-                        await self._leave(client)
+                        await leave_client(client)
                     self._trouble(f"session with {self.url} ended: {why}")
                 await asyncio.sleep(next(delays))
         finally:
@@ -399,33 +399,6 @@ class MqttPublisher:
             tls_context=self._tls,
             logger=logger,
         )
-
-    @staticmethod
-    async def _enter(client: aiomqtt.Client) -> None:
-        """``client.__aenter__``, leaving nothing open when it fails or is cancelled.
-
-        Cancelled, it lets the attempt finish (aiomqtt's connect runs in an executor thread
-        and cannot be abandoned half-way) and then closes what it opened.
-        """
-        attempt = asyncio.ensure_future(client.__aenter__())
-        try:
-            await asyncio.shield(attempt)
-        except asyncio.CancelledError:
-            try:
-                await attempt
-            except aiomqtt.MqttError:
-                _abandon(client)
-            else:
-                await MqttPublisher._leave(client)
-            raise
-        except aiomqtt.MqttError:
-            _abandon(client)
-            raise
-
-    @staticmethod
-    async def _leave(client: aiomqtt.Client) -> None:
-        with contextlib.suppress(aiomqtt.MqttError):
-            await client.__aexit__(None, None, None)
 
     def _connected(self) -> None:
         s = self.stats
@@ -517,20 +490,3 @@ class MqttPublisher:
                 s.disconnects,
                 s.dropped,
             )
-
-
-def _abandon(client: aiomqtt.Client) -> None:
-    """Close the socket of a connection attempt that failed.
-
-    aiomqtt 2.5 leaves the socket of an attempt that timed out waiting for CONNACK open and
-    registered with the event loop (a connection a stalled broker may complete later).
-    paho's ``disconnect()`` queues a DISCONNECT and closes the socket once it is written,
-    through aiomqtt's own socket callbacks; with no socket it does nothing. The paho client
-    is aiomqtt's private ``_client``: reached with ``getattr`` so that a change in aiomqtt
-    costs a leak, never a crash.
-    """
-    paho = getattr(client, "_client", None)
-    disconnect = getattr(paho, "disconnect", None)
-    if callable(disconnect):
-        with contextlib.suppress(Exception):
-            disconnect()
