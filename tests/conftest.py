@@ -21,7 +21,7 @@ settings.load_profile("default")
 CONFIGS = config_dir()
 
 # a real Mosquitto on a free loopback port, per test (tests/mqtt_broker.py)
-pytest_plugins = ["tests.mqtt_broker"]
+pytest_plugins = ["tests.mqtt_broker", "tests.flights"]
 
 
 def pytest_configure(config: pytest.Config) -> None:

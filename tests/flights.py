@@ -1,0 +1,39 @@
+"""Recorded flights for tests that read the project's own tlogs (replay, report).
+
+``crossing_flight`` (session scope) flies the ``crossing`` scenario once per test run with
+``companion demo`` (sim-bridge PX4 personality and the companion daemon as two processes,
+lockstep over loopback UDP, obstacles on MAVLink) and returns the output folder: it holds
+``flight.tlog``, ``metrics.json``, the ``companion.toml`` the daemon ran with, and the logs.
+Tests must not modify the folder (copy what they change).
+
+Register with ``pytest_plugins = ["tests.flights"]`` (done in ``tests/conftest.py``).
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+from companion.demo import run_demo
+
+
+def _closed_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture(scope="session")
+def crossing_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("crossing_flight")
+    m = run_demo(
+        scenario="crossing",
+        out_dir=out,
+        personality="px4",
+        mqtt_url=f"mqtt://127.0.0.1:{_closed_tcp_port()}",  # no broker: MAVLink obstacles
+    )
+    if m["companion_exit_code"] != 0 or m["setpoints_sent"] < 100:
+        pytest.fail(f"the recorded flight did not fly: {m}; see {out}/companion.log")
+    return out
