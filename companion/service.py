@@ -20,7 +20,9 @@ and in lockstep it is the answer even while the companion is not commanding.
 
 Recording: every frame in and out (the transport's raw hook) goes to the tlog with the
 wall-clock time, MAVProxy's link bits 0 (received) / 3 (sent); flushed at least every
-``flush_interval_s`` so a kill loses at most that.
+``flush_interval_s`` so a kill loses at most that. The obstacle set each plan used goes
+into the tlog only (never on the link), from component 155 (MAV_COMP_ID_LOG), when it
+changes, at most ``record.obstacles_hz`` (companion.obstacles.record).
 
 Stopping: SIGTERM/SIGINT -> brake (zero velocity, sent while we were streaming), stop
 streaming, flush and close the tlog, exit 0.
@@ -48,6 +50,7 @@ from companion.link.codec import MavlinkCodec, build_message, signing_timestamp_
 from companion.link.engage import Engagement
 from companion.link.vehicle import Part
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
+from companion.obstacles.record import ObstacleRecorder
 from companion.obstacles.store import ObstacleStore
 from companion.planner.types import ObstacleSet
 from companion.scenario.models import load_scenario
@@ -62,6 +65,8 @@ MSG_LOCAL_POSITION_NED = 32
 OBSTACLE_MESSAGES = frozenset({11037, 330, 246})  # OBSTACLE_DISTANCE_3D, _DISTANCE, ADSB
 FEED_SOURCE_MQTT = "mqtt"
 FEED_SOURCE_MAVLINK = "mavlink"
+#: MAV_COMP_ID_LOG: the component the record-only frames (obstacles used) come from
+RECORDER_COMPONENT_ID = 155
 
 
 @dataclass(slots=True)
@@ -115,6 +120,12 @@ class CompanionService:
                 (lambda: signing_timestamp_from_unix(wall_clock())) if key is not None else None
             ),
         )
+        # frames that go only into the tlog (the obstacles used): their own component and
+        # sequence, so the autopilot's view of our sequence numbers has no gaps
+        self._record_codec = MavlinkCodec(
+            system_id=lk.system_id, component_id=RECORDER_COMPONENT_ID
+        )
+        self.obstacle_recorder = ObstacleRecorder(config.record.obstacles_hz)
         self._clock = clock
         self._wall = wall_clock
         self.notifier = notifier or Notifier()
@@ -277,11 +288,22 @@ class CompanionService:
         )
         d = self.control.decide(state, age, obstacles, feed_lost=feed_lost)
         self.stats.plans += 1
+        if self.tlog is not None and state is not None:
+            self._record_obstacles(obstacles, d.time_boot_ms, now)
         if eng.should_stream() and eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
             self.stats.setpoints_sent += 1
             self._was_streaming = True
         if state is not None:
             self._diagnostics(d)
+
+    def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int, now: float) -> None:
+        """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""
+        msgs = self.obstacle_recorder.maybe_record(obstacles, time_boot_ms, now)
+        if not msgs or self.tlog is None:
+            return
+        stamp = int(self._wall() * 1e6)
+        for m in msgs:
+            self.tlog.write(stamp, self._record_codec.send(m), link=LINK_SENT)
 
     def _diagnostics(self, d: Decision) -> None:
         g = self.planner.diagnostics

@@ -100,6 +100,13 @@ class RecordConfig(StrictModel):
         Path("flight.tlog"), description="every message in and out, plus decisions; None: off"
     )
     flush_interval_s: float = Field(1.0, gt=0, le=10, description="a kill loses at most this")
+    obstacles_hz: float = Field(
+        5.0,
+        ge=0,
+        le=50,
+        description="most often the obstacle set the planner used is written to the tlog "
+        "(also on every change of ids); 0: off",
+    )
 
 
 class FailsafeConfig(StrictModel):

@@ -1,0 +1,213 @@
+"""The obstacles the planner used, written into the flight record as standard messages.
+
+A tlog holds MAVLink frames only, so the record of "what the companion knew" is made of
+messages every MAVLink tool can read (mavlogdump, MAVExplorer and QGroundControl plot
+them as named values):
+
+* ``NAMED_VALUE_INT`` ``FPID_OBN`` = N opens a snapshot of N obstacles, stamped with the
+  ``time_boot_ms`` of the plan that used it;
+* then, per obstacle ``i`` (0 .. N-1, in the planner's order), three ``DEBUG_VECT``
+  stamped ``time_usec = time_boot_ms * 1000``: ``OBP<k>`` the centre (x, y, z, NED m),
+  ``OBV<k>`` the velocity (NED m/s) and ``OBS<k>`` the size (radius m, half height m, 0),
+  where ``k`` is the obstacle's *index*: a small integer given to each obstacle id once,
+  the first time it is recorded, and announced then with a ``STATUSTEXT``
+  ``"FPID obstacle <k>: <id>"`` (severity DEBUG). A DEBUG_VECT name holds 10 characters,
+  so an id string cannot go in it.
+
+Values are float32 (the messages' type): ~10 um at 100 m, plenty for plots and for
+re-planning that does not have to be bit-identical. The encoder is pure (it returns the
+messages); :class:`ObstacleRecordReader` turns a message stream back into snapshots.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any, Final
+
+import numpy as np
+
+from companion.link.codec import MavMessage, build_message
+from companion.planner.types import ObstacleSet
+
+__all__ = [
+    "COUNT_NAME",
+    "STATUS_PREFIX",
+    "ObstacleRecordReader",
+    "ObstacleRecorder",
+    "RecordedSnapshot",
+]
+
+COUNT_NAME: Final = "FPID_OBN"
+STATUS_PREFIX: Final = "FPID obstacle "
+_MAV_SEVERITY_DEBUG: Final = 7
+_STATUS_MAX: Final = 50
+_MAX_INDEX: Final = 9_999_999  # "OBP" + 7 digits fills the 10-character name
+
+
+class ObstacleRecorder:
+    """Decides when to record the obstacle set and encodes it (pure; no I/O).
+
+    A snapshot is recorded when the set differs from the last one recorded (a store hands
+    out the same object while nothing changed) and either its ids changed or
+    ``1 / rate_hz`` seconds have passed since the last record; ``rate_hz`` 0 turns
+    recording off.
+    """
+
+    def __init__(self, rate_hz: float) -> None:
+        if not rate_hz >= 0:
+            msg = f"obstacle record rate must be >= 0 Hz, got {rate_hz!r}"
+            raise ValueError(msg)
+        self.period_s = 1.0 / rate_hz if rate_hz > 0 else float("inf")
+        self._index: dict[str, int] = {}
+        self._last: ObstacleSet | None = None
+        self._last_ids: tuple[str, ...] | None = None
+        self._last_t = float("-inf")
+        self.snapshots = 0
+
+    def maybe_record(
+        self, obstacles: ObstacleSet, time_boot_ms: int, now_s: float
+    ) -> list[MavMessage]:
+        if self.period_s == float("inf") or obstacles is self._last:
+            return []
+        if obstacles.ids == self._last_ids and now_s - self._last_t < self.period_s:
+            return []
+        self._last = obstacles
+        self._last_ids = obstacles.ids
+        self._last_t = now_s
+        self.snapshots += 1
+        return self.encode(obstacles, time_boot_ms)
+
+    def encode(self, obstacles: ObstacleSet, time_boot_ms: int) -> list[MavMessage]:
+        out: list[MavMessage] = []
+        usec = int(time_boot_ms) * 1000
+        out.append(
+            build_message(
+                "NAMED_VALUE_INT",
+                time_boot_ms=int(time_boot_ms),
+                name=COUNT_NAME,
+                value=obstacles.count,
+            )
+        )
+        c = obstacles.center_ned_m.tolist()
+        v = obstacles.velocity_ned_mps.tolist()
+        r = obstacles.radius_m.tolist()
+        h = obstacles.half_height_m.tolist()
+        for i, oid in enumerate(obstacles.ids):
+            k = self._index.get(oid)
+            if k is None:
+                k = min(len(self._index), _MAX_INDEX)
+                self._index[oid] = k
+                text = f"{STATUS_PREFIX}{k}: {oid}"[:_STATUS_MAX]
+                out.append(build_message("STATUSTEXT", severity=_MAV_SEVERITY_DEBUG, text=text))
+            for prefix, (x, y, z) in (
+                ("OBP", c[i]),
+                ("OBV", v[i]),
+                ("OBS", (r[i], h[i], 0.0)),
+            ):
+                out.append(
+                    build_message("DEBUG_VECT", name=f"{prefix}{k}", time_usec=usec, x=x, y=y, z=z)
+                )
+        return out
+
+
+@dataclass(slots=True)
+class RecordedSnapshot:
+    """One recorded obstacle set: the plan's ``time_boot_ms`` and the obstacles."""
+
+    time_boot_ms: int
+    obstacles: ObstacleSet
+
+
+@dataclass(slots=True)
+class _Pending:
+    time_boot_ms: int
+    expected: int
+    rows: dict[int, dict[str, tuple[float, float, float]]] = field(default_factory=dict)
+    order: list[int] = field(default_factory=list)
+
+
+class ObstacleRecordReader:
+    """Feeds on decoded messages (any order of other traffic in between); collects snapshots.
+
+    Incomplete snapshots (a truncated log, a lost frame) are counted in ``incomplete`` and
+    dropped, never guessed at.
+    """
+
+    def __init__(self) -> None:
+        self.names: dict[int, str] = {}
+        self.snapshots: list[RecordedSnapshot] = []
+        self.incomplete = 0
+        self._pending: _Pending | None = None
+
+    def feed(self, msg: Any) -> RecordedSnapshot | None:
+        """Take one message; return a snapshot when this message completed one."""
+        t = msg.get_type()
+        if t == "NAMED_VALUE_INT":
+            if _text(msg.name) != COUNT_NAME:
+                return None
+            self._drop_pending()
+            self._pending = _Pending(int(msg.time_boot_ms), int(msg.value))
+            return self._complete()
+        if t == "STATUSTEXT":
+            text = _text(msg.text)
+            if text.startswith(STATUS_PREFIX):
+                num, sep, oid = text[len(STATUS_PREFIX) :].partition(": ")
+                if sep and num.isdigit():
+                    self.names[int(num)] = oid
+            return None
+        if t != "DEBUG_VECT" or self._pending is None:
+            return None
+        name = _text(msg.name)
+        prefix, idx = name[:3], name[3:]
+        if prefix not in ("OBP", "OBV", "OBS") or not idx.isdigit():
+            return None
+        p = self._pending
+        if int(msg.time_usec) != p.time_boot_ms * 1000:
+            self._drop_pending()
+            return None
+        k = int(idx)
+        if k not in p.rows:
+            p.rows[k] = {}
+            p.order.append(k)
+        p.rows[k][prefix] = (float(msg.x), float(msg.y), float(msg.z))
+        return self._complete()
+
+    def feed_all(self, msgs: Iterable[Any]) -> list[RecordedSnapshot]:
+        for m in msgs:
+            self.feed(m)
+        self.finish()
+        return self.snapshots
+
+    def finish(self) -> None:
+        self._drop_pending()
+
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            self.incomplete += 1
+            self._pending = None
+
+    def _complete(self) -> RecordedSnapshot | None:
+        p = self._pending
+        if p is None or len(p.order) < p.expected:
+            return None
+        if any(len(p.rows[k]) < 3 for k in p.order):  # P, V and S
+            return None
+        n = p.expected
+        ks = p.order[:n]
+        ids = tuple(self.names.get(k, f"#{k}") for k in ks)
+        c = np.array([p.rows[k]["OBP"] for k in ks], dtype=np.float64).reshape(n, 3)
+        v = np.array([p.rows[k]["OBV"] for k in ks], dtype=np.float64).reshape(n, 3)
+        s = np.array([p.rows[k]["OBS"] for k in ks], dtype=np.float64).reshape(n, 3)
+        snap = RecordedSnapshot(
+            p.time_boot_ms, ObstacleSet(ids, c, v, s[:, 0].copy(), s[:, 1].copy())
+        )
+        self.snapshots.append(snap)
+        self._pending = None
+        return snap
+
+
+def _text(value: object) -> str:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    return str(value).rstrip("\x00")

@@ -1,0 +1,175 @@
+"""The obstacle record: what the planner used, as standard messages in the tlog, read back."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from companion.io.tlog import iter_tlog
+from companion.link.codec import MavlinkCodec, build_message
+from companion.obstacles.record import ObstacleRecorder, ObstacleRecordReader
+from companion.planner.types import ObstacleSet
+
+
+def oset(ids: list[str], xs: list[float] | None = None) -> ObstacleSet:
+    n = len(ids)
+    c = np.zeros((n, 3))
+    c[:, 0] = xs if xs is not None else np.arange(n) * 3.0
+    c[:, 2] = -5.0
+    v = np.zeros((n, 3))
+    v[:, 1] = 1.5
+    return ObstacleSet(tuple(ids), c, v, np.full(n, 0.75), np.arange(n) * 0.5)
+
+
+def over_the_wire(msgs: list) -> list:
+    """Pack with one codec, parse with another: what a tlog reader would get."""
+    tx = MavlinkCodec(system_id=1, component_id=155)
+    rx = MavlinkCodec(system_id=255, component_id=190)
+    out = []
+    for m in msgs:
+        out.extend(rx.receive_data(tx.send(m)))
+    return out
+
+
+def test_snapshot_round_trips_through_the_wire() -> None:
+    rec = ObstacleRecorder(5.0)
+    s = oset(["tree-1", "bird", "pole 7"])
+    msgs = rec.maybe_record(s, 12_340, 0.0)
+    kinds = [m.get_type() for m in msgs]
+    assert kinds.count("NAMED_VALUE_INT") == 1
+    assert kinds.count("STATUSTEXT") == 3  # each id announced once
+    assert kinds.count("DEBUG_VECT") == 9
+    reader = ObstacleRecordReader()
+    snaps = reader.feed_all(over_the_wire(msgs))
+    assert len(snaps) == 1
+    got = snaps[0]
+    assert got.time_boot_ms == 12_340
+    assert got.obstacles.ids == s.ids
+    for a, b in (
+        (got.obstacles.center_ned_m, s.center_ned_m),
+        (got.obstacles.velocity_ned_mps, s.velocity_ned_mps),
+        (got.obstacles.radius_m, s.radius_m),
+        (got.obstacles.half_height_m, s.half_height_m),
+    ):
+        np.testing.assert_allclose(a, b, rtol=1e-6)
+    assert reader.incomplete == 0
+
+
+def test_rate_limit_and_id_changes() -> None:
+    rec = ObstacleRecorder(2.0)  # at most every 0.5 s while the ids stay the same
+    a = oset(["a", "b"])
+    assert rec.maybe_record(a, 0, 0.0)
+    assert rec.maybe_record(a, 20, 0.02) == []  # the same object: nothing new
+    moved = oset(["a", "b"], [1.0, 2.0])
+    assert rec.maybe_record(moved, 100, 0.1) == []  # moved, but too soon
+    assert rec.maybe_record(oset(["a", "b"], [1.5, 2.5]), 600, 0.6)  # period passed
+    grown = oset(["a", "b", "c"])
+    msgs = rec.maybe_record(grown, 620, 0.62)  # a new id: at once
+    assert msgs
+    # only the new id is announced; the known ones keep their index
+    texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+    assert texts == ["FPID obstacle 2: c"]
+    assert rec.snapshots == 3
+
+
+def test_zero_rate_records_nothing_and_bad_rates_are_refused() -> None:
+    assert ObstacleRecorder(0.0).maybe_record(oset(["a"]), 0, 0.0) == []
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="rate"):
+            ObstacleRecorder(bad)
+
+
+def test_empty_set_is_a_snapshot_of_nothing() -> None:
+    rec = ObstacleRecorder(5.0)
+    snaps = ObstacleRecordReader().feed_all(over_the_wire(rec.maybe_record(oset([]), 5, 0.0)))
+    assert len(snaps) == 1
+    assert snaps[0].obstacles.count == 0
+
+
+def test_incomplete_snapshots_are_counted_not_guessed() -> None:
+    rec = ObstacleRecorder(5.0)
+    first = over_the_wire(rec.maybe_record(oset(["a", "b"]), 0, 0.0))
+    second = over_the_wire(rec.maybe_record(oset(["a", "b"], [9.0, 8.0]), 1000, 1.0))
+    reader = ObstacleRecordReader()
+    # the first snapshot loses its last vector (a lost frame), the second is whole
+    snaps = reader.feed_all([*first[:-1], *second])
+    assert reader.incomplete == 1
+    assert [s.time_boot_ms for s in snaps] == [1000]
+    np.testing.assert_allclose(snaps[0].obstacles.center_ned_m[:, 0], [9.0, 8.0])
+    # and a log cut in the middle of one
+    reader2 = ObstacleRecordReader()
+    assert reader2.feed_all(second[:4]) == []
+    assert reader2.incomplete == 1
+
+
+def test_other_traffic_in_between_is_ignored() -> None:
+    rec = ObstacleRecorder(5.0)
+    msgs = over_the_wire(rec.maybe_record(oset(["a"]), 40, 0.0))
+    noise = over_the_wire(
+        [
+            build_message("NAMED_VALUE_FLOAT", time_boot_ms=40, name="FPID_KA", value=1.0),
+            build_message("DEBUG_VECT", name="OTHER", time_usec=40_000, x=1.0, y=2.0, z=3.0),
+            build_message("NAMED_VALUE_INT", time_boot_ms=40, name="SOMETHING", value=3),
+        ]
+    )
+    snaps = ObstacleRecordReader().feed_all([msgs[0], *noise, *msgs[1:]])
+    assert len(snaps) == 1
+    assert snaps[0].obstacles.ids == ("a",)
+
+
+@given(
+    st.lists(
+        st.tuples(
+            st.floats(-1e4, 1e4, allow_nan=False, allow_subnormal=False),
+            st.floats(0.01, 100.0),
+        ),
+        max_size=30,
+    )
+)
+def test_any_set_round_trips_within_float32(rows: list[tuple[float, float]]) -> None:
+    ids = [f"id-{i}" for i in range(len(rows))]
+    s = oset(ids, [x for x, _ in rows])
+    s.radius_m.flags.writeable = True
+    s.radius_m[:] = [r for _, r in rows]
+    snaps = ObstacleRecordReader().feed_all(over_the_wire(ObstacleRecorder(1.0).encode(s, 7)))
+    assert len(snaps) == 1
+    np.testing.assert_allclose(
+        snaps[0].obstacles.center_ned_m, s.center_ned_m, rtol=1e-6, atol=1e-6
+    )
+    np.testing.assert_allclose(snaps[0].obstacles.radius_m, s.radius_m, rtol=1e-6)
+
+
+def test_the_daemon_records_the_obstacles_it_used(crossing_flight) -> None:
+    """The recorded flight's tlog holds snapshots: from component 155, never on the link."""
+    reader = ObstacleRecordReader()
+    rx = MavlinkCodec(system_id=254, component_id=1)
+    sources = set()
+    for rec in iter_tlog(crossing_flight / "flight.tlog"):
+        m = rx.receive_frame(rec.frame)
+        if m is None:
+            continue
+        if m.get_type() in ("DEBUG_VECT", "NAMED_VALUE_INT"):
+            sources.add((m.get_srcComponent(), rec.link))
+        reader.feed(m)
+    reader.finish()
+    assert sources == {(155, 3)}  # the recorder's component, written as "sent" (link 3)
+    assert len(reader.snapshots) > 10
+    assert reader.incomplete == 0
+    # the crossing scenario's movers arrive over MAVLink: a mover seen in two snapshots
+    # a second or more apart has moved
+    ids_seen = {i for s in reader.snapshots for i in s.obstacles.ids}
+    assert ids_seen
+    first: dict[str, tuple[int, np.ndarray]] = {}
+    moved = 0
+    for s in reader.snapshots:
+        for i, oid in enumerate(s.obstacles.ids):
+            c = s.obstacles.center_ned_m[i]
+            if oid not in first:
+                first[oid] = (s.time_boot_ms, c.copy())
+            elif s.time_boot_ms - first[oid][0] >= 1000 and np.linalg.norm(c - first[oid][1]) > 1.0:
+                moved += 1
+    assert moved > 0
+    times = [s.time_boot_ms for s in reader.snapshots]
+    assert times == sorted(times)
