@@ -1,0 +1,173 @@
+"""The daemon over a serial UART, end to end: ``serial:/dev/pts/N:921600`` on a pty pair.
+
+The companion (its own process, ``companion run``) opens the pty's slave side as its UART.
+The test holds the master side and bridges it to sim-bridge's UDP link the way a
+MAVProxy-style router would: the byte stream from the companion is cut back into whole
+MAVLink frames (a UART delivers any split; sim-bridge's UDP reader takes whole frames per
+datagram), and every datagram from sim-bridge is written to the master as it came.
+sim-bridge runs in lockstep, so the flight's pace is set by the answers that come back
+through the serial line. Checked: HEARTBEAT discovery, telemetry in, setpoints out, and
+the vehicle flown in OFFBOARD.
+
+A pty does not pace bytes at the baud rate (termios keeps the value, the kernel ignores
+it), so this checks the framing, the raw mode and the event-loop plumbing, not bandwidth.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import time
+import tty
+from typing import Any
+
+from companion.link.codec import MavlinkCodec
+from tests.e2e.harness import (
+    HOST,
+    PX4_OFFBOARD,
+    finish_sim_bridge,
+    is_brake,
+    read_tlog,
+    reaped,
+    start_companion,
+    start_sim_bridge,
+    stop_process,
+    wait_for,
+    write_companion_toml,
+)
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, bridge: PtyUdpBridge) -> None:
+        self.bridge = bridge
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.bridge.from_udp(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        pass
+
+
+class PtyUdpBridge:
+    """pty master <-> one UDP socket that sim-bridge sends to (``udpout`` to :attr:`port`)."""
+
+    def __init__(self) -> None:
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)  # no echo before the companion configures the line itself
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+        self.codec = MavlinkCodec(system_id=252, component_id=1)
+        self.up: dict[str, int] = {}  # companion -> vehicle, by message name
+        self.vehicle_modes: list[int] = []
+        self._down_codec = MavlinkCodec(system_id=251, component_id=1)
+        self._sim: Any = None
+        self._udp: asyncio.DatagramTransport | None = None
+        self._txbuf = bytearray()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self.port = 0
+
+    async def __aenter__(self) -> PtyUdpBridge:  # noqa: PYI034
+        self._loop = asyncio.get_running_loop()
+        self._udp, _ = await self._loop.create_datagram_endpoint(
+            lambda: _Udp(self), local_addr=(HOST, 0)
+        )
+        self.port = int(self._udp.get_extra_info("sockname")[1])
+        self._loop.add_reader(self.master, self._from_pty)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        assert self._loop is not None
+        self._loop.remove_reader(self.master)
+        self._loop.remove_writer(self.master)
+        if self._udp is not None:
+            self._udp.close()
+        os.close(self.master)
+        os.close(self.slave)
+
+    def _from_pty(self) -> None:
+        try:
+            data = os.read(self.master, 65536)
+        except (BlockingIOError, OSError):
+            return
+        msgs = self.codec.receive_data(data)
+        for m in msgs:
+            self.up[m.get_type()] = self.up.get(m.get_type(), 0) + 1
+        if msgs and self._sim is not None and self._udp is not None:
+            self._udp.sendto(b"".join(bytes(m.get_msgbuf()) for m in msgs), self._sim)
+
+    def from_udp(self, data: bytes, addr: Any) -> None:
+        self._sim = addr
+        for m in self._down_codec.receive_datagram(data):
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                self.vehicle_modes.append(int(m.custom_mode))
+        if self._txbuf:
+            self._txbuf += data
+            return
+        try:
+            n = os.write(self.master, data)
+        except BlockingIOError:
+            n = 0
+        if n < len(data):
+            self._txbuf += data[n:]
+            assert self._loop is not None
+            self._loop.add_writer(self.master, self._drain)
+
+    def _drain(self) -> None:
+        try:
+            n = os.write(self.master, self._txbuf)
+        except BlockingIOError:
+            return
+        del self._txbuf[:n]
+        if not self._txbuf:
+            assert self._loop is not None
+            self._loop.remove_writer(self.master)
+
+
+async def test_companion_flies_over_a_serial_pty(tmp_path):
+    tlog = tmp_path / "flight.tlog"
+    log = tmp_path / "companion.log"
+    async with PtyUdpBridge() as bridge:
+        cfg = write_companion_toml(
+            tmp_path / "companion.toml", endpoint=f"serial:{bridge.path}:921600", tlog=tlog
+        )
+        comp = start_companion(cfg, log)
+        with reaped(comp):
+            # the daemon has the line once its HEARTBEAT comes out of the master side
+            await wait_for(lambda: bridge.up.get("HEARTBEAT", 0) > 0, 20, "companion HEARTBEAT")
+            t0 = time.monotonic()
+            sim = start_sim_bridge(
+                f"udpout:127.0.0.1:{bridge.port}",
+                log=tmp_path / "sim_bridge.log",
+                lockstep=True,
+                duration_s=50.0,
+            )
+            with reaped(sim):
+                stats = await asyncio.to_thread(finish_sim_bridge, sim, 60)
+            wall = time.monotonic() - t0
+            code = stop_process(comp)
+    text = log.read_text()
+    assert code == 0, text[-3000:]
+    assert "px4 autopilot found" in text  # HEARTBEAT discovery over the UART
+    assert "text='engaged'" in text
+    # setpoints went out through the serial line and drove the lockstep
+    assert bridge.up.get("SET_POSITION_TARGET_LOCAL_NED", 0) > 500
+    assert bridge.up.get("SET_MESSAGE_INTERVAL", 0) + bridge.up.get("COMMAND_LONG", 0) > 0
+    assert bridge.codec.stats.bad_crc == 0
+    assert bridge.codec.stats.garbage_bytes == 0
+    assert stats["lockstep_frames"] > 1000
+    assert stats["lockstep_timeouts"] == 0
+    assert PX4_OFFBOARD in bridge.vehicle_modes
+    with contextlib.suppress(KeyError):
+        print(f"serial: {stats['frames']} frames in {wall:.1f} s wall")
+    # telemetry in and setpoints out, as the companion recorded them
+    records, st, undecoded = read_tlog(tlog)
+    assert st.bad_records == 0
+    assert undecoded == 0
+    rx = [r.msg for r in records if not r.sent]
+    tx = [r.msg for r in records if r.sent]
+    assert sum(m.get_type() == "LOCAL_POSITION_NED" for m in rx) > 1000
+    assert any(m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 for m in rx)
+    moving = [m for m in tx if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and not is_brake(m)]
+    assert len(moving) > 500
+    assert max(m.vx for m in moving) > 2.0  # along the crossing path, +x
