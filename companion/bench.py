@@ -35,6 +35,10 @@ TARGETS: dict[str, tuple[str, float]] = {
     "physics_steps_per_s": (">=", 40_000.0),
     "sim_quadrotor_realtime_factor": (">=", 100.0),
     "sitl_lockstep_realtime_factor": (">=", 80.0),
+    "e2e_latency_ms.p99": ("<=", 2.0),
+    "daemon_cpu_percent": ("<=", 10.0),
+    "demo_wall_s": ("<=", 15.0),
+    "replay_vs_pymavlink": (">=", 1.0),
 }
 
 
@@ -127,7 +131,37 @@ def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[
             lambda: run_scenario(short, plant="quadrotor").metrics, reps
         )
     out["sitl_lockstep_realtime_factor"] = bench_sitl_lockstep(20.0 if quick else 800.0)
+    out.update(bench_daemon(quick=quick))
     out["machine"] = machine_info()
+    return out
+
+
+def bench_daemon(*, quick: bool = False) -> dict[str, Any]:
+    """The daemon's figures: real-time latency and CPU (companion.bench_daemon), and the
+    wall time of the paper demo in lockstep (quick: its first 40 s only)."""
+    import tempfile  # noqa: PLC0415
+
+    from companion.bench_daemon import bench_daemon_realtime  # noqa: PLC0415
+    from companion.demo import run_demo  # noqa: PLC0415
+
+    out: dict[str, Any] = {}
+    rt = bench_daemon_realtime(window_s=3.0) if quick else bench_daemon_realtime()
+    if "error" in rt:
+        out["e2e_latency_ms"] = None
+        out["daemon_cpu_percent"] = None
+        out["e2e_problems"] = [rt["error"]]
+    else:
+        out.update(rt)
+    with tempfile.TemporaryDirectory(prefix="fpid-bench-demo-") as tmp:
+        m = run_demo(
+            scenario="paper",
+            out_dir=Path(tmp),
+            duration_s=40.0 if quick else None,
+            mqtt_url="mqtt://127.0.0.1:1883",
+        )
+    out["demo_wall_s"] = m["wall_s"]
+    out["demo_obstacle_source"] = m["obstacle_source"]
+    out["demo_completed"] = bool(m["completed"] and m["collisions"] == 0) if not quick else None
     return out
 
 
@@ -186,18 +220,24 @@ def _lookup(results: dict[str, Any], dotted: str) -> Any:
 def format_bench(results: dict[str, Any]) -> str:
     lines = [f"{'measure':36} {'value':>14}  target"]
     flat: list[tuple[str, Any]] = []
-    for k, v in results.items():
-        if k == "machine":
-            continue
+
+    def walk(prefix: str, v: Any) -> None:
         if isinstance(v, dict):
-            for n, d in v.items():
-                for q, x in d.items():
-                    flat.append((f"{k}.{n}.{q}", x))
+            for n, x in v.items():
+                walk(f"{prefix}.{n}", x)
         else:
-            flat.append((k, v))
+            flat.append((prefix, v))
+
+    for k, v in results.items():
+        if k != "machine":
+            walk(k, v)
     for name, value in flat:
         tgt = TARGETS.get(name)
-        shown = "n/a" if value is None else f"{value:,.6g}"
+        if value is None or isinstance(value, bool | str | list):
+            shown = "n/a" if value is None else str(value)
+            lines.append(f"{name:36} {shown:>14}")
+            continue
+        shown = f"{value:,.6g}"
         if tgt is None or value is None:
             mark = ""
         else:

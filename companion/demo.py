@@ -139,7 +139,10 @@ def run_demo(
     personality: str = "px4",
     mqtt_url: str = "mqtt://127.0.0.1:1883",
     timeout_s: float | None = None,
+    duration_s: float | None = None,
 ) -> dict[str, Any]:
+    """Fly ``scenario`` (see the module notes); ``duration_s`` cuts the flight short
+    (simulated seconds; the scenario's own duration by default), for quick runs."""
     sc_path = resolve_scenario_path(scenario).resolve()
     sc = load_scenario(sc_path)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -191,7 +194,7 @@ def run_demo(
                 personality,
                 "--lockstep",
                 "--duration",
-                str(sc.duration_s),
+                str(sc.duration_s if duration_s is None else duration_s),
                 "--endpoint",
                 f"udpout:127.0.0.1:{port}",
                 "--stats",

@@ -126,6 +126,7 @@ class CompanionService:
             system_id=lk.system_id, component_id=RECORDER_COMPONENT_ID
         )
         self.obstacle_recorder = ObstacleRecorder(config.record.obstacles_hz)
+        self._to_record: tuple[ObstacleSet, int, float] | None = None
         self._clock = clock
         self._wall = wall_clock
         self.notifier = notifier or Notifier()
@@ -255,6 +256,9 @@ class CompanionService:
             out.extend(self._extra)
             self._extra.clear()
             link.send_batch_nowait(out)
+            if self._to_record is not None:
+                self._record_obstacles(*self._to_record)
+                self._to_record = None
             if self.tlog is not None:
                 self.tlog.maybe_flush(int(self._wall() * 1e6))
             if self.notifier.watchdog_interval_s is not None and now >= next_watchdog:
@@ -289,7 +293,8 @@ class CompanionService:
         d = self.control.decide(state, age, obstacles, feed_lost=feed_lost)
         self.stats.plans += 1
         if self.tlog is not None and state is not None:
-            self._record_obstacles(obstacles, d.time_boot_ms, now)
+            # written after the setpoint went out (_control): it is not on the hot path
+            self._to_record = (obstacles, d.time_boot_ms, now)
         if eng.should_stream() and eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
             self.stats.setpoints_sent += 1
             self._was_streaming = True

@@ -29,6 +29,14 @@ def test_bench_quick_json_has_every_key(capsys):
     assert r["physics_steps_per_s"] > 0
     assert r["sim_quadrotor_realtime_factor"] > 0
     assert r["sitl_lockstep_realtime_factor"] > 0  # the lockstep peer flew to the end
+    # the daemon's figures: measured on a real flight, with the 100 MQTT obstacles in use
+    assert "e2e_problems" not in r, r.get("e2e_problems")
+    lat = r["e2e_latency_ms"]
+    assert 0 < lat["p50"] <= lat["p99"] <= lat["max"]
+    assert 0 < r["daemon_cpu_percent"] < 200
+    assert r["e2e_obstacles_used"] >= 100
+    assert 40 <= r["e2e_setpoint_rate_hz"] <= 60
+    assert r["demo_wall_s"] > 0
     assert r["machine"]["cpus"] >= 1
 
 
@@ -47,3 +55,14 @@ def test_bench_human_table(capsys):
     assert "met" in text
     assert "MISSED" in text  # 0.01 > 0.005
     assert "planner_step_us.4.p50" in text
+    nested = format_bench(
+        {
+            "e2e_latency_ms": {"p50": 0.5, "p99": 3.0, "max": 4.0},
+            "demo_completed": None,
+            "e2e_problems": ["x"],
+            "machine": {},
+        }
+    )
+    assert "e2e_latency_ms.p99" in nested
+    assert "<= 2  MISSED" in nested
+    assert "demo_completed" in nested
