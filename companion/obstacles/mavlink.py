@@ -23,6 +23,12 @@ valid but not usable here). No input raises: every value that comes out is finit
     ``mav3d:SYS.COMP:N`` for ``obstacle_id`` N; UINT16_MAX ("unknown") gets a per-scan id
     ``mav3d:SYS.COMP:tMS:K`` (K counting within one ``time_boot_ms``) so that it is never
     confused with a tracked one: it simply expires.
+    Velocity (the message has none): for a tracked id, from successive reports by the
+    sender's ``time_boot_ms``: the finite difference, smoothed (``track_smoothing`` is the
+    newest difference's weight). A track restarts at zero velocity when the reports are more
+    than ``track_max_gap_s`` apart, when time goes backwards (a reboot), or when the
+    difference is faster than ``track_max_speed_mps`` (a jump: another object, or a bad
+    fix); a repeated report (same time) keeps the velocity. Anonymous points stay at zero.
 
 ``OBSTACLE_DISTANCE`` (a horizontal scan; replaces the sensor's previous scan)
     Element ``j`` looks along ``angle_offset + j * increment`` degrees (``increment_f``
@@ -90,6 +96,7 @@ _FLAG_VELOCITY: Final = 8
 _FLAG_CALLSIGN: Final = 16
 _FLAG_VERTICAL: Final = 128
 _SLACK_M: Final = 1e-3
+_MAX_TRACKS: Final = 4096  # the oldest track is forgotten beyond this
 _MAX_RADIUS_M: Final = 1.0e3
 
 #: ADSB_EMITTER_TYPE values by name (MAVLink common.xml).
@@ -136,6 +143,10 @@ class MavlinkObstacleConfig(StrictModel):
     adsb_half_height_m: float = Field(0.0, ge=0, le=1000, description="m")
     adsb_max_tslc_s: int = Field(10, ge=0, le=255, description="s; older reports ignored")
     adsb_id: Literal["callsign", "icao"] = "callsign"
+    track_velocity: bool = Field(True, description="OBSTACLE_DISTANCE_3D velocity by tracking")
+    track_max_gap_s: float = Field(2.0, gt=0, le=60, description="s; a longer gap restarts")
+    track_smoothing: float = Field(0.5, gt=0, le=1, description="weight of the newest estimate")
+    track_max_speed_mps: float = Field(60.0, gt=0, le=400, description="faster: a jump")
 
     @field_validator("adsb_radius_by_emitter_m")
     @classmethod
@@ -290,6 +301,8 @@ class MavlinkObstacleParser:
         }
         self._anon_key: tuple[int, int, int] | None = None
         self._anon_count = 0
+        # OBSTACLE_DISTANCE_3D tracks: id -> (time_boot_ms, centre, velocity, estimated)
+        self._tracks: dict[str, tuple[int, Vec3, Vec3, bool]] = {}
 
     def parse(
         self,
@@ -363,9 +376,37 @@ class MavlinkObstacleParser:
                 self._anon_key, self._anon_count = key, 0
             oid = f"mav3d:{sys_id}.{comp_id}:t{key[2]}:{self._anon_count}"
             self._anon_count += 1
+            vel: Vec3 = (0.0, 0.0, 0.0)
         else:
             oid = f"mav3d:{sys_id}.{comp_id}:{n}"
-        return ObstacleUpdate(_one(oid, centre, self.config.point_radius_m))
+            vel = self._track(oid, _int(msg.time_boot_ms), centre)
+        return ObstacleUpdate(_one(oid, centre, self.config.point_radius_m, vel))
+
+    def _track(self, oid: str, t_ms: int, c: Vec3) -> Vec3:
+        """The velocity of a tracked point from its previous report (see module notes)."""
+        cfg = self.config
+        v: Vec3 = (0.0, 0.0, 0.0)
+        if not cfg.track_velocity:
+            return v
+        tracks = self._tracks
+        prev = tracks.pop(oid, None)  # re-inserted last: the dict stays oldest-first
+        estimated = False
+        if prev is not None:
+            t0, c0, v0, had = prev
+            dt = (t_ms - t0) / 1000.0
+            if dt == 0.0:
+                v, estimated = v0, had
+            elif 0.0 < dt <= cfg.track_max_gap_s:
+                rx, ry, rz = (c[0] - c0[0]) / dt, (c[1] - c0[1]) / dt, (c[2] - c0[2]) / dt
+                if math.sqrt(rx * rx + ry * ry + rz * rz) <= cfg.track_max_speed_mps:
+                    a = cfg.track_smoothing if had else 1.0
+                    b = 1.0 - a
+                    v = (a * rx + b * v0[0], a * ry + b * v0[1], a * rz + b * v0[2])
+                    estimated = True
+        tracks[oid] = (t_ms, c, v, estimated)
+        if len(tracks) > _MAX_TRACKS:
+            del tracks[next(iter(tracks))]
+        return v
 
     # -- OBSTACLE_DISTANCE --------------------------------------------------------------------
 

@@ -378,3 +378,82 @@ def test_any_field_values_give_finite_obstacles_or_nothing(msg, pose, home, pack
     assert len(set(o.ids)) == o.count
     store = ObstacleStore(default_ttl_s=1.0, max_obstacles=100)
     assert store.upsert("mavlink", o, 0.0, scan=u.scan) == o.count  # the store takes them all
+
+
+# -- OBSTACLE_DISTANCE_3D velocity by tracking --------------------------------------------
+
+
+def _point(t_ms: int, x: float, y: float, n: int = 7):
+    return wire(
+        mav.MAVLink_obstacle_distance_3d_message(
+            t_ms, 0, mav.MAV_FRAME_LOCAL_NED, n, x, y, -10.0, 0.0, 500.0
+        )
+    )
+
+
+def _vel(parser: MavlinkObstacleParser, msg) -> np.ndarray:
+    u = parser.parse(msg)
+    assert u is not None
+    return u.obstacles.velocity_ned_mps[0]
+
+
+def test_3d_tracked_point_gets_its_velocity() -> None:
+    """A point crossing at (3, -2) m/s, reported at 10 Hz: the first report is at rest,
+    the second has the finite difference, later ones stay on it."""
+    parser = MavlinkObstacleParser()
+    vs = [_vel(parser, _point(1000 + 100 * k, 3.0 * 0.1 * k, -2.0 * 0.1 * k)) for k in range(20)]
+    np.testing.assert_allclose(vs[0], 0.0)
+    np.testing.assert_allclose(vs[1], (3.0, -2.0, 0.0), atol=1e-4)
+    np.testing.assert_allclose(vs[-1], (3.0, -2.0, 0.0), atol=1e-4)
+
+
+def test_3d_track_smoothing_and_restarts() -> None:
+    cfg = MavlinkObstacleConfig(track_smoothing=0.25, track_max_gap_s=1.0, track_max_speed_mps=20)
+    parser = MavlinkObstacleParser(config=cfg)
+    _vel(parser, _point(0, 0.0, 0.0))
+    np.testing.assert_allclose(_vel(parser, _point(100, 0.4, 0.0)), (4.0, 0.0, 0.0), atol=1e-4)
+    # a step to 8 m/s: a quarter of the way per report
+    np.testing.assert_allclose(_vel(parser, _point(200, 1.2, 0.0)), (5.0, 0.0, 0.0), atol=1e-4)
+    # the same report again (same time): velocity kept
+    np.testing.assert_allclose(_vel(parser, _point(200, 1.2, 0.0)), (5.0, 0.0, 0.0), atol=1e-4)
+    # a gap over track_max_gap_s restarts the track at rest
+    np.testing.assert_allclose(_vel(parser, _point(1500, 2.0, 0.0)), 0.0)
+    np.testing.assert_allclose(_vel(parser, _point(1600, 2.5, 0.0)), (5.0, 0.0, 0.0), atol=1e-4)
+    # a jump faster than track_max_speed_mps (another object, a bad fix): at rest again
+    np.testing.assert_allclose(_vel(parser, _point(1700, 30.0, 0.0)), 0.0)
+    # time going backwards (the sender rebooted): at rest
+    np.testing.assert_allclose(_vel(parser, _point(50, 30.5, 0.0)), 0.0)
+    # tracks are per id and per sender: another id starts at rest
+    np.testing.assert_allclose(_vel(parser, _point(60, 0.0, 0.0, n=8)), 0.0)
+
+
+def test_3d_anonymous_points_and_tracking_off_stay_at_rest() -> None:
+    parser = MavlinkObstacleParser()
+    for k in range(3):
+        np.testing.assert_allclose(_vel(parser, _point(100 * k, k * 1.0, 0.0, n=65535)), 0.0)
+    off = MavlinkObstacleParser(config=MavlinkObstacleConfig(track_velocity=False))
+    for k in range(3):
+        np.testing.assert_allclose(_vel(off, _point(100 * k, k * 1.0, 0.0)), 0.0)
+
+
+@settings(max_examples=150)
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 5000),
+            st.floats(-1e4, 1e4, allow_nan=False),
+            st.floats(-1e4, 1e4, allow_nan=False),
+        ),
+        min_size=1,
+        max_size=30,
+    )
+)
+def test_3d_tracked_velocity_is_finite_and_bounded(reports) -> None:
+    cfg = MavlinkObstacleConfig(track_max_speed_mps=25.0)
+    parser = MavlinkObstacleParser(config=cfg)
+    for t, x, y in reports:
+        u = parser.parse(_point(t, x, y))
+        assert u is not None
+        v = u.obstacles.velocity_ned_mps[0]
+        assert np.all(np.isfinite(v))
+        assert np.linalg.norm(v) <= 25.0 + 1e-9
