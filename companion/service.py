@@ -25,13 +25,17 @@ into the tlog only (never on the link), from component 155 (MAV_COMP_ID_LOG), wh
 changes, at most ``record.obstacles_hz`` (companion.obstacles.record).
 
 Stopping: SIGTERM/SIGINT -> brake (zero velocity, sent while we were streaming), stop
-streaming, flush and close the tlog, exit 0.
+streaming, log every counter (:meth:`CompanionService.counters`: frames dropped on the link
+by reason, bad MQTT payloads by kind, decisions by reason, per obstacle source) as one JSON
+object on a ``counters:`` line, flush and close the tlog, exit 0.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import json
 import logging
 import math
 import time
@@ -41,7 +45,7 @@ from typing import Any
 
 from companion.control import ControlLoop, Decision
 from companion.geo import ned_to_global
-from companion.io import Direction, open_link
+from companion.io import Direction, MessageLink, open_link
 from companion.io.keys import read_signing_key
 from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
 from companion.io.systemd import Notifier
@@ -172,9 +176,55 @@ class CompanionService:
                     self._mqtt_task = mqtt_task
         finally:
             self.notifier.stopping()
+            logger.info("counters: %s", json.dumps(self.counters(link), separators=(",", ":")))
             if self.tlog is not None:
                 self.tlog.close()
         return self.stats
+
+    def counters(self, link: MessageLink | None = None) -> dict[str, Any]:
+        """Every counter of the daemon (logged at exit): what came in and what was dropped
+        on the link (by reason), the MQTT feed's (bad payloads by kind), the control loop's
+        decisions by reason, and each obstacle source's."""
+        s = self.stats
+        out: dict[str, Any] = {
+            "service": {
+                "messages_in": s.messages_in,
+                "plans": s.plans,
+                "setpoints_sent": s.setpoints_sent,
+                "brakes": s.brakes,
+            },
+            "mavlink_rx": self.codec.stats.as_dict(),
+        }
+        if link is not None:
+            out["link"] = dataclasses.asdict(link.stats)
+        c = self.control.stats
+        out["control"] = {
+            "by_reason": dict(c.by_reason),
+            "planner_errors": c.planner_errors,
+            "last_error": c.last_error,
+        }
+        if self.mqtt is not None:
+            m = self.mqtt.stats
+            out["mqtt"] = {
+                "messages": m.messages,
+                "valid": m.valid,
+                "bad": {k.value: v for k, v in m.bad.items()},
+                "rejected": m.rejected,
+                "seq_gaps": m.seq_gaps,
+                "connects": m.connects,
+                "reconnects": m.reconnects,
+                "connect_failures": m.connect_failures,
+                "disconnects": m.disconnects,
+            }
+        out["obstacles"] = {
+            src: {
+                k: v
+                for k, v in dataclasses.asdict(self.store.source_stats(src)).items()
+                if k != "last_update_s"
+            }
+            for src in self.store.sources
+        }
+        return out
 
     async def _stopper(self, stop: asyncio.Event) -> None:
         await stop.wait()
