@@ -137,19 +137,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import logging  # noqa: PLC0415
     import signal  # noqa: PLC0415
 
+    from companion.logs import configure_logging  # noqa: PLC0415
     from companion.service import CompanionService  # noqa: PLC0415
     from companion.settings import load_companion_config  # noqa: PLC0415
 
     cfg = load_companion_config(args.config)
-    logging.basicConfig(
-        level=cfg.log.level.upper(),
-        format=(
-            '{"t": "%(asctime)s", "level": "%(levelname)s", "msg": "%(message)s"}'
-            if cfg.log.format == "json"
-            else "%(asctime)s %(levelname)s %(name)s: %(message)s"
-        ),
-        stream=sys.stderr,
-    )
+    configure_logging(cfg.log.level, cfg.log.format)
     service = CompanionService(cfg)
 
     async def main() -> None:
@@ -164,6 +157,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
             stats.messages_in,
             stats.plans,
             stats.setpoints_sent,
+            extra={
+                "messages_in": stats.messages_in,
+                "plans": stats.plans,
+                "setpoints_sent": stats.setpoints_sent,
+                "brakes": stats.brakes,
+            },
         )
 
     asyncio.run(main())
