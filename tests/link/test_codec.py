@@ -755,3 +755,12 @@ def test_px4_tlog_differs_from_pymavlink_by_one_frame_exactly():
     i = next(k for k, f in enumerate(frames) if f[0] == 0xFD and _msgid(f) == 300)
     assert frames[i + 1][0] == 0xFE
     assert len(frames[i + 1]) == 11
+
+
+def test_pymavlink_uses_the_fast_crc() -> None:
+    """fastcrc is a dependency so that pymavlink's CRC is native, not pure Python."""
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    assert ardupilotmega.x25crc is ardupilotmega._x25crc_fast
+    # and it computes CRC-16/MCRF4XX: the standard check value of "123456789"
+    assert ardupilotmega.x25crc(b"123456789").crc == 0x6F91
