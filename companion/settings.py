@@ -105,7 +105,7 @@ class RecordConfig(StrictModel):
         ge=0,
         le=50,
         description="most often the obstacle set the planner used is written to the tlog "
-        "(also on every change of ids); 0: off",
+        "(and at once when an id never recorded appears); 0: off",
     )
 
 

@@ -49,9 +49,10 @@ class ObstacleRecorder:
     """Decides when to record the obstacle set and encodes it (pure; no I/O).
 
     A snapshot is recorded when the set differs from the last one recorded (a store hands
-    out the same object while nothing changed) and either its ids changed or
-    ``1 / rate_hz`` seconds have passed since the last record; ``rate_hz`` 0 turns
-    recording off.
+    out the same object while nothing changed) and either ``1 / rate_hz`` seconds have
+    passed since the last record or it holds an id never recorded before (so that a
+    short-lived obstacle is not missed; ids that come and go, such as a range sensor's
+    sectors, are recorded at the rate once known); ``rate_hz`` 0 turns recording off.
     """
 
     def __init__(self, rate_hz: float) -> None:
@@ -70,7 +71,9 @@ class ObstacleRecorder:
     ) -> list[MavMessage]:
         if self.period_s == float("inf") or obstacles is self._last:
             return []
-        if obstacles.ids == self._last_ids and now_s - self._last_t < self.period_s:
+        if now_s - self._last_t < self.period_s and (
+            obstacles.ids == self._last_ids or all(i in self._index for i in obstacles.ids)
+        ):
             return []
         self._last = obstacles
         self._last_ids = obstacles.ids

@@ -71,7 +71,11 @@ def test_rate_limit_and_id_changes() -> None:
     # only the new id is announced; the known ones keep their index
     texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
     assert texts == ["FPID obstacle 2: c"]
-    assert rec.snapshots == 3
+    # known ids coming and going (a range sensor's sectors) wait for the period
+    assert rec.maybe_record(oset(["a", "c"]), 640, 0.64) == []
+    assert rec.maybe_record(oset(["b"]), 700, 0.70) == []
+    assert rec.maybe_record(oset(["b"]), 1200, 1.2)
+    assert rec.snapshots == 4
 
 
 def test_zero_rate_records_nothing_and_bad_rates_are_refused() -> None:
