@@ -127,7 +127,7 @@ def obstacle_tracks(data: FlightData, cfg: ReportConfig) -> tuple[list[ObstacleT
             ObstacleTrack(o.id, "scenario", t, centers[j], o.radius_m, o.half_height_m, dist[j])
             for j, o in enumerate(sc.obstacles)
         ]
-        return tracks, f"scenario {sc.name} ({cfg.source}), moved in the log's time"
+        return tracks, f"the scenario's ({sc.name}), moved in the log's time"
     if data.obstacle_tracks:
         kinds = sorted({o.source for o in data.obstacle_tracks})
         return list(data.obstacle_tracks), "reported in the log (" + ", ".join(kinds) + ")"

@@ -56,7 +56,8 @@ def _num(x: float, digits: int = 2, unit: str = "") -> str:
 def _vs(value: float, limit: float | None, digits: int = 2) -> str:
     if limit is None:
         return _num(value, digits)
-    flag = " (over)" if math.isfinite(value) and value > limit else ""
+    # MAVLink floats are float32: a value at its limit reads up to ~1e-7 relatively above it
+    flag = " (over)" if math.isfinite(value) and value > limit * (1 + 1e-5) + 1e-6 else ""
     return f"{_num(value, digits)} / {_num(limit, digits)}{flag}"
 
 

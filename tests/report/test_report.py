@@ -85,6 +85,10 @@ def test_crossing_flight_has_every_figure(crossing_report) -> None:
     assert "Figures skipped" not in page
     for oid in ("bird_a", "bird_b", "drone_c", "balloon", "mast"):
         assert f"min clearance to {oid}" in page
+    # float32 values at a limit are not flagged as over it (commanded a_lat is 4.0 at most)
+    row = re.search(r"max commanded lateral acceleration.*?</tr>", page)
+    assert row is not None
+    assert "(over)" not in row.group(0)
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +104,7 @@ def test_crossing_summary_matches_demo_metrics(crossing_flight: Path, crossing_d
         crossing_flight / "companion.toml", recorded_by_companion=data.recorded_by_companion
     )
     tracks, source = obstacle_tracks(data, cfg)
-    assert source.startswith("scenario crossing")
+    assert source.startswith("the scenario's (crossing)")
     whole, control = summarize(data, cfg, tracks)
     assert control.name == "companion in control"
     for oid, want in metrics["min_clearance_by_obstacle_m"].items():
