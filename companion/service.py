@@ -71,6 +71,9 @@ FEED_SOURCE_MQTT = "mqtt"
 FEED_SOURCE_MAVLINK = "mavlink"
 #: MAV_COMP_ID_LOG: the component the record-only frames (obstacles used) come from
 RECORDER_COMPONENT_ID = 155
+#: NAMED_VALUE_FLOAT names of the planner's state of mind, in this order: k_a, k_b, zeta,
+#: the normalised error and its rate, and the error scale e_m
+_DIAGNOSTIC_NAMES = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
 
 
 @dataclass(slots=True)
@@ -139,6 +142,7 @@ class CompanionService:
         self._wake = asyncio.Event()
         self._was_streaming = False
         self._extra: list[Any] = []  # diagnostics, sent after the engagement's messages
+        self._diag_msgs: list[Any] = []
         self._mqtt_task: asyncio.Task[None] | None = None
         self.mqtt: MqttObstacleSubscriber | None = None
 
@@ -362,20 +366,15 @@ class CompanionService:
 
     def _diagnostics(self, d: Decision) -> None:
         g = self.planner.diagnostics
-        for name, value in (
-            ("FPID_KA", g.k_a),
-            ("FPID_KB", g.k_b),
-            ("FPID_ZETA", g.zeta),
-            ("FPID_E", g.e_norm),
-            ("FPID_DE", g.de_norm),
-            ("FPID_EM", g.e_m),
-        ):
-            v = float(value)
-            self._extra.append(
-                build_message(
-                    "NAMED_VALUE_FLOAT",
-                    time_boot_ms=d.time_boot_ms,
-                    name=name,
-                    value=v if math.isfinite(v) else 0.0,  # NaN before the first plan
-                )
+        msgs = self._diag_msgs
+        if not msgs:
+            # built once and updated in place: they are packed before the next tick
+            msgs.extend(
+                build_message("NAMED_VALUE_FLOAT", time_boot_ms=0, name=name, value=0.0)
+                for name in _DIAGNOSTIC_NAMES
             )
+        for m, value in zip(msgs, (g.k_a, g.k_b, g.zeta, g.e_norm, g.de_norm, g.e_m), strict=True):
+            v = float(value)
+            m.time_boot_ms = d.time_boot_ms
+            m.value = v if math.isfinite(v) else 0.0  # NaN before the first plan
+        self._extra.extend(msgs)

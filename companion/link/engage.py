@@ -112,6 +112,7 @@ CMD_SET_MESSAGE_INTERVAL: Final = int(_D.MAV_CMD_SET_MESSAGE_INTERVAL)
 CMD_DO_SET_MODE: Final = int(_D.MAV_CMD_DO_SET_MODE)
 CMD_ARM_DISARM: Final = int(_D.MAV_CMD_COMPONENT_ARM_DISARM)
 CMD_NAV_TAKEOFF: Final = int(_D.MAV_CMD_NAV_TAKEOFF)
+_WATCHDOG_PERIOD_S: Final = 0.1  # the telemetry watchdog looks at most this often, s
 
 
 class EngageState(enum.StrEnum):
@@ -396,6 +397,7 @@ class Engagement:
         self._cmd: _Command | None = None
         self._queue: deque[_Command] = deque()
         self._streams: dict[str, _Stream] = {}
+        self._watchdog_s = -math.inf  # when the telemetry watchdog last looked
         self._flags = _Flags()
         self._sp = _Streaming()
         self._link_ok = False
@@ -763,6 +765,10 @@ class Engagement:
         self._command_timers(now_s)
 
     def _telemetry_watchdog(self, now_s: float) -> None:
+        # it judges silences of seconds: looking at 10 Hz is enough (it ran per message)
+        if 0.0 <= now_s - self._watchdog_s < _WATCHDOG_PERIOD_S:
+            return
+        self._watchdog_s = now_s
         cfg = self.config
         for st in self._streams.values():
             if not st.acked or st.queued:
