@@ -71,6 +71,8 @@ FEED_SOURCE_MQTT = "mqtt"
 FEED_SOURCE_MAVLINK = "mavlink"
 #: MAV_COMP_ID_LOG: the component the record-only frames (obstacles used) come from
 RECORDER_COMPONENT_ID = 155
+#: the tlog's first record names the scenario flown: STATUSTEXT "FPID mission: <name>"
+MISSION_PREFIX = "FPID mission: "
 #: NAMED_VALUE_FLOAT names of the planner's state of mind, in this order: k_a, k_b, zeta,
 #: the normalised error and its rate, and the error scale e_m
 _DIAGNOSTIC_NAMES = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
@@ -161,6 +163,7 @@ class CompanionService:
                 append=True,
                 flush_interval_us=round(cfg.record.flush_interval_s * 1e6),
             ).open()
+            self._record_text(f"{MISSION_PREFIX}{self.scenario.name}")
         link = open_link(
             cfg.link.parsed_endpoint(), self.codec, raw_hook=self._record, queue_size=2000
         )
@@ -354,6 +357,12 @@ class CompanionService:
             self._was_streaming = True
         if state is not None:
             self._diagnostics(d)
+
+    def _record_text(self, text: str) -> None:
+        """A STATUSTEXT (severity INFO) into the tlog only, from the recorder's component."""
+        if self.tlog is not None:
+            msg = build_message("STATUSTEXT", severity=6, text=text[:50])
+            self.tlog.write(int(self._wall() * 1e6), self._record_codec.send(msg), link=LINK_SENT)
 
     def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int, now: float) -> None:
         """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""

@@ -177,3 +177,14 @@ def test_the_daemon_records_the_obstacles_it_used(crossing_flight) -> None:
     assert moved > 0
     times = [s.time_boot_ms for s in reader.snapshots]
     assert times == sorted(times)
+
+
+def test_the_tlog_names_the_mission_first(crossing_flight) -> None:
+    """A report or replay can find the scenario flown from the tlog alone."""
+    rx = MavlinkCodec(system_id=254, component_id=1)
+    first = next(iter_tlog(crossing_flight / "flight.tlog"))
+    m = rx.receive_frame(first.frame)
+    assert m is not None
+    assert m.get_type() == "STATUSTEXT"
+    assert m.get_srcComponent() == 155
+    assert m.text == "FPID mission: crossing"
