@@ -9,7 +9,8 @@ watchdog between them):
 1. **stale position** - no position, or one older than ``position_stale_s`` (our clock,
    receive time): brake to zero velocity and hold (``BRAKE_HOLD``), never guess;
 2. **planning error** - any exception from the planner (a bug, or inputs it cannot use):
-   brake and hold, counted and remembered for the log; the loop keeps running;
+   brake and hold, counted and remembered for the log (``last_exception``); the loop keeps
+   running;
 3. **obstacle feed lost while movers are expected** - the horizontal speed of the
    setpoint is capped at ``feed_lost_speed_cap_mps`` (and the acceleration feed-forward
    scaled with it), so the vehicle creeps instead of flying blind at full speed;
@@ -68,6 +69,8 @@ class ControlLoop:
         self.planner = planner
         self.failsafe = failsafe
         self.stats = ControlStats()
+        #: the last planning failure itself (with its traceback), for the daemon's log
+        self.last_exception: Exception | None = None
         self._last_planned_ms: int | None = None
         self._last: Decision | None = None
 
@@ -98,6 +101,7 @@ class ControlLoop:
         except Exception as exc:  # noqa: BLE001 - any planning failure must brake, not crash
             self.stats.planner_errors += 1
             self.stats.last_error = f"{type(exc).__name__}: {exc}"
+            self.last_exception = exc
             self.planner.reset()
             return self._brake(state.t_s, Reason.PLANNER_ERROR, stamp)
         reason = Reason.PLANNED

@@ -24,6 +24,10 @@ wall-clock time, MAVProxy's link bits 0 (received) / 3 (sent); flushed at least 
 into the tlog only (never on the link), from component 155 (MAV_COMP_ID_LOG), when it
 changes, at most ``record.obstacles_hz`` (companion.obstacles.record).
 
+Failsafes (companion.control) are logged when they start and when they end, not every
+tick: stale position (warning, braking), planning failure (error, with the traceback,
+braking), obstacle feed lost while movers are expected (warning, speed capped).
+
 Stopping: SIGTERM/SIGINT -> brake (zero velocity, sent while we were streaming), stop
 streaming, log every counter (:meth:`CompanionService.counters`: frames dropped on the link
 by reason, bad MQTT payloads by kind, decisions by reason, per obstacle source) as one JSON
@@ -43,7 +47,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from companion.control import ControlLoop, Decision
+from companion.control import ControlLoop, Decision, Reason
 from companion.geo import ned_to_global
 from companion.io import Direction, MessageLink, open_link
 from companion.io.keys import read_signing_key
@@ -69,6 +73,7 @@ MSG_LOCAL_POSITION_NED = 32
 OBSTACLE_MESSAGES = frozenset({11037, 330, 246})  # OBSTACLE_DISTANCE_3D, _DISTANCE, ADSB
 FEED_SOURCE_MQTT = "mqtt"
 FEED_SOURCE_MAVLINK = "mavlink"
+_BRAKE_REASONS = frozenset({Reason.STALE_POSITION, Reason.PLANNER_ERROR})
 #: MAV_COMP_ID_LOG: the component the record-only frames (obstacles used) come from
 RECORDER_COMPONENT_ID = 155
 #: the tlog's first record names the scenario flown: STATUSTEXT "FPID mission: <name>"
@@ -143,6 +148,8 @@ class CompanionService:
         self.tlog: TlogWriter | None = None
         self._wake = asyncio.Event()
         self._was_streaming = False
+        self._feed_lost = False
+        self._brake_reason: Reason | None = None  # the failsafe braking now, for the log
         self._extra: list[Any] = []  # diagnostics, sent after the engagement's messages
         self._diag_msgs: list[Any] = []
         self._mqtt_task: asyncio.Task[None] | None = None
@@ -349,6 +356,7 @@ class CompanionService:
         )
         d = self.control.decide(state, age, obstacles, feed_lost=feed_lost)
         self.stats.plans += 1
+        self._log_failsafes(d, age, feed_lost)
         if self.tlog is not None and state is not None:
             # written after the setpoint went out (_control): it is not on the hot path
             self._to_record = (obstacles, d.time_boot_ms, now)
@@ -357,6 +365,43 @@ class CompanionService:
             self._was_streaming = True
         if state is not None:
             self._diagnostics(d)
+
+    def _log_failsafes(self, d: Decision, position_age_s: float, feed_lost: bool) -> None:
+        """Log each failsafe once when it starts and once when it ends (not every tick)."""
+        if feed_lost != self._feed_lost:
+            self._feed_lost = feed_lost
+            if feed_lost:
+                logger.warning(
+                    "obstacle feed lost while movers are expected: speed capped at %.1f m/s",
+                    self.config.failsafe.feed_lost_speed_cap_mps,
+                )
+            else:
+                logger.info("obstacle feed back: speed cap lifted")
+        if d.reason in (Reason.REPEAT, Reason.NO_POSITION):
+            return  # a watchdog repeat, or no position yet (start-up): nothing changed
+        brake = d.reason if d.reason in _BRAKE_REASONS else None
+        if brake is self._brake_reason:
+            return
+        old, self._brake_reason = self._brake_reason, brake
+        if brake is Reason.STALE_POSITION:
+            logger.warning(
+                "position telemetry stale (%.2f s old, limit %.2f s): braking and holding",
+                position_age_s,
+                self.config.failsafe.position_stale_s,
+            )
+        elif brake is Reason.PLANNER_ERROR:
+            exc = self.control.last_exception
+            logger.error(
+                "planning failed: %s; braking and holding",
+                self.control.stats.last_error,
+                exc_info=(type(exc), exc, exc.__traceback__) if exc is not None else None,
+            )
+        elif old is not None:
+            logger.info(
+                "%s cleared: planning again (%d planner errors so far)",
+                old.value,
+                self.control.stats.planner_errors,
+            )
 
     def _record_text(self, text: str) -> None:
         """A STATUSTEXT (severity INFO) into the tlog only, from the recorder's component."""

@@ -50,7 +50,8 @@ enabled = false
 """
 
 
-async def test_broker_restart_mid_flight(tmp_path, mqtt_broker):
+async def test_broker_restart_mid_flight(tmp_path, mqtt_broker, caplog):
+    caplog.set_level("INFO", logger="companion")
     port = free_udp_port()
     tlog = tmp_path / "flight.tlog"
     cfg = write_companion_toml(
@@ -140,3 +141,12 @@ async def test_broker_restart_mid_flight(tmp_path, mqtt_broker):
     assert max(capped) <= CAP_MPS + 1e-6
     assert svc.control.stats.capped > 0
     assert max(after) > CAP_MPS + 0.5
+    # logged once as it started, once as it ended (the feed is also 'lost' at start-up,
+    # until the first message)
+    logged = [(r.created, r.getMessage()) for r in caplog.records if r.name == "companion"]
+    lost = [t for t, m in logged if "obstacle feed lost" in m and t > t_stop]
+    lifted = [t for t, m in logged if "speed cap lifted" in m and t > t_stop]
+    assert len(lost) == 1
+    assert t_stop + FEED_STALE_S - 0.1 <= lost[0] <= t_stop + FEED_STALE_S + SLACK_S
+    assert len(lifted) == 1
+    assert t_start <= lifted[0] <= t_back + SLACK_S

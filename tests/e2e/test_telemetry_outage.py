@@ -83,6 +83,9 @@ async def test_telemetry_outage_brakes_holds_and_resumes(tmp_path):
     assert code == 0, (tmp_path / "companion.log").read_text()[-3000:]
     companion_log = (tmp_path / "companion.log").read_text()
     assert "HEARTBEAT lost" not in companion_log  # 2 s is under the 3 s link timeout
+    # the failsafe is logged once when it starts and once when it ends
+    assert companion_log.count("position telemetry stale") == 1
+    assert companion_log.count("stale_position cleared: planning again") == 1
 
     sps = log.setpoints
     during = [s for s in sps if t_cut <= s.wall_s < t_back]
