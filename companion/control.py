@@ -10,7 +10,8 @@ watchdog between them):
    receive time): brake to zero velocity and hold (``BRAKE_HOLD``), never guess;
 2. **planning error** - any exception from the planner (a bug, or inputs it cannot use):
    brake and hold, counted and remembered for the log (``last_exception``); the loop keeps
-   running;
+   running. The planner's state is reset except its progress along the path, so when
+   planning works again the vehicle goes on from where it is;
 3. **obstacle feed lost while movers are expected** - the horizontal speed of the
    setpoint is capped at ``feed_lost_speed_cap_mps`` (and the acceleration feed-forward
    scaled with it), so the vehicle creeps instead of flying blind at full speed;
@@ -102,7 +103,9 @@ class ControlLoop:
             self.stats.planner_errors += 1
             self.stats.last_error = f"{type(exc).__name__}: {exc}"
             self.last_exception = exc
-            self.planner.reset()
+            # forget what may have caused it, but not the progress along the path: a fresh
+            # planner would pull the vehicle back to the path's start
+            self.planner.reset(keep_path_time=True)
             return self._brake(state.t_s, Reason.PLANNER_ERROR, stamp)
         reason = Reason.PLANNED
         if feed_lost and sp.mode is not SetpointMode.BRAKE_HOLD:

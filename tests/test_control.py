@@ -68,6 +68,31 @@ def test_a_planner_exception_brakes_and_the_loop_goes_on(monkeypatch):
     )
 
 
+def test_a_planner_exception_mid_path_keeps_the_progress_along_the_path(monkeypatch):
+    c = loop()
+    t = 0.0
+    for _ in range(500):  # 10 s along the path, the vehicle where the reference is
+        t += 0.02
+        p = np.array(c.planner.path.sample(c.planner.path_time_s)[0])
+        c.decide(VehicleState(t, p, np.zeros(3)), 0.01, ObstacleSet.empty(), feed_lost=False)
+    tau = c.planner.path_time_s
+    assert tau > 5.0
+
+    def boom(*_a, **_k):
+        raise RuntimeError("bug")
+
+    monkeypatch.setattr(c.planner, "step", boom)
+    c.decide(VehicleState(t + 0.02, p, np.zeros(3)), 0.01, ObstacleSet.empty(), feed_lost=False)
+    monkeypatch.undo()
+    assert c.planner.path_time_s == tau  # not back to the path's start
+    d = c.decide(VehicleState(t + 0.04, p, np.zeros(3)), 0.01, ObstacleSet.empty(), feed_lost=False)
+    assert d.reason is Reason.PLANNED
+    assert c.planner.path_time_s >= tau
+    # it pulls along the path, not back to where the path starts
+    start = np.array(c.planner.path.sample(0.0)[0])
+    assert float(np.dot(d.setpoint.velocity_ned_mps, start - p)) <= 0.0
+
+
 def test_feed_lost_caps_the_horizontal_speed():
     c = loop()
     for k in range(100):  # let the velocity setpoint build up along the path

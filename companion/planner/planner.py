@@ -256,8 +256,13 @@ class Planner:
     def path_done(self) -> bool:
         return self._s.tau >= self.path.duration_s
 
-    def reset(self) -> None:
+    def reset(self, *, keep_path_time: bool = False) -> None:
+        """Forget the loop's state. ``keep_path_time`` keeps the progress along the path
+        (``tau``), so a reset mid-flight does not send the vehicle back to the start."""
+        tau = self._s.tau
         self._s = _State()
+        if keep_path_time:
+            self._s.tau = tau
         self.diagnostics = PlannerDiagnostics()
 
     def brake(self, t_s: float) -> Setpoint:
