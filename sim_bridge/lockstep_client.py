@@ -9,21 +9,47 @@ received, so two runs against the same scenario and seed see the same bytes.
 
 Blocking socket, no asyncio: it is a tool, kept small; it runs in its own process or
 thread beside the server.
+
+Lean on purpose (the benchmark measures the round trip, and this peer's turnaround is part
+of it): a datagram is walked frame by frame on its headers; a LOCAL_POSITION_NED is checked
+(length, CRC with the dialect's CRC-extra) and only its ``time_boot_ms`` is read; the answer
+is one SET_POSITION_TARGET_LOCAL_NED whose payload is packed with pymavlink's own format
+for that message and framed here (header, sequence, CRC), byte for byte what
+:meth:`~companion.link.codec.MavlinkCodec.send` makes (a test holds it to that). Anything
+else it acts on (the first HEARTBEAT) goes through the codec.
 """
 
 from __future__ import annotations
 
 import socket
+import struct
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Final
 
-from companion.link.codec import MavlinkCodec, build_message, frame_length
+from companion.link.codec import MavlinkCodec, dialect, frame_length
 
 __all__ = ["LockstepClient", "LockstepResult"]
 
 MSG_HEARTBEAT = 0
 MSG_LOCAL_POSITION_NED = 32
+MSG_SET_POSITION_TARGET_LOCAL_NED = 84
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
+_POS_CLS: Final[Any] = dialect.MAVLink_local_position_ned_message
+_POS_CRC_EXTRA: Final = bytes((_POS_CLS.crc_extra,))
+_POS_LEN: Final = struct.calcsize(_POS_CLS.unpacker.format)
+_SP_CLS: Final[Any] = dialect.MAVLink_set_position_target_local_ned_message
+_SP_FORMAT: Final[struct.Struct] = struct.Struct(_SP_CLS.unpacker.format)
+_SP_CRC_EXTRA: Final = bytes((_SP_CLS.crc_extra,))
+_U32: Final = struct.Struct("<I")
+_U16: Final = struct.Struct("<H")
+_x25crc: Final[Any] = dialect.x25crc
+
+
+def _crc_ok(frame: bytes, end: int, crc_extra: bytes) -> bool:
+    """CRC of an unsigned-or-signed MAVLink 2 frame (header after the magic + payload)."""
+    crc = _x25crc(frame[1:end])
+    crc.accumulate(crc_extra)
+    return int(crc.crc) == frame[end] | frame[end + 1] << 8
 
 
 @dataclass(slots=True)
@@ -51,6 +77,9 @@ class LockstepClient:
         self._sock.settimeout(timeout_s)
         self.port: int = self._sock.getsockname()[1]
         self._codec = MavlinkCodec(system_id=1, component_id=191)
+        # what it sends is numbered here (one sequence for the command and the answers)
+        self._mav: Any = dialect.MAVLink(None, 1, 191)
+        self._seq = 0
         self._rate = rate_hz
         self._vel = velocity_ned_mps
         self._record = record
@@ -59,89 +88,85 @@ class LockstepClient:
     def close(self) -> None:
         self._sock.close()
 
-    def _wanted(self, data: bytes) -> list[Any]:
-        """Decode only the frames this peer acts on (HEARTBEAT, LOCAL_POSITION_NED): the
-        rest of each datagram (attitude, obstacles, ...) is skipped by its msgid."""
-        out: list[Any] = []
-        i, n = 0, len(data)
-        while i < n:
-            length = frame_length(data[i : i + 10])
-            if length is None or i + length > n:
-                break
-            magic = data[i]
-            if magic == 0xFD:
-                mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-            else:
-                mid = data[i + 5]
-            if mid in (MSG_HEARTBEAT, MSG_LOCAL_POSITION_NED):
-                msg = self._codec.receive_frame(data[i : i + length])
-                if msg is not None:
-                    out.append(msg)
-            i += length
+    def _interval_command(self, heartbeat: Any) -> bytes:
+        """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``rate_hz``, to the heartbeat's sender."""
+        cmd = dialect.MAVLink_command_long_message(
+            heartbeat.get_srcSystem(),
+            heartbeat.get_srcComponent(),
+            dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+            0,
+            float(MSG_LOCAL_POSITION_NED),
+            1e6 / self._rate,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+        )
+        mav = self._mav
+        mav.seq = self._seq
+        self._seq = (self._seq + 1) & 0xFF
+        out: bytes = cmd.pack(mav)
         return out
+
+    def _answer(self, stamp: int, target_system: int, target_component: int) -> bytes:
+        """The velocity setpoint stamped ``stamp``, framed as the codec frames it."""
+        vx, vy, vz = self._vel
+        payload = _SP_FORMAT.pack(
+            stamp, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0,
+            VELOCITY_ONLY_MASK, target_system, target_component, 1,
+        )  # fmt: skip
+        n = len(payload)
+        while n > 1 and payload[n - 1] == 0:  # MAVLink 2 trailing-zero truncation
+            n -= 1
+        codec = self._codec
+        seq = self._seq
+        self._seq = (seq + 1) & 0xFF
+        frame = bytearray((0xFD, n, 0, 0, seq, codec.system_id, codec.component_id, 84, 0, 0))
+        frame += payload[:n]
+        crc = _x25crc(frame[1:])
+        crc.accumulate(_SP_CRC_EXTRA)
+        frame += _U16.pack(crc.crc)
+        return bytes(frame)
 
     def run(self, until_time_boot_ms: int) -> LockstepResult:
         """Serve until a position at or past ``until_time_boot_ms``, or the server is gone."""
         res = LockstepResult(received=self._raw)
-        peer: tuple[str, int] | None = None
         asked = False
         codec = self._codec
-        vx, vy, vz = self._vel
-        answer: Any = build_message(  # fields are set on it below: Any at the boundary
-            "SET_POSITION_TARGET_LOCAL_NED",
-            time_boot_ms=0,
-            target_system=1,
-            target_component=1,
-            coordinate_frame=1,
-            type_mask=VELOCITY_ONLY_MASK,
-            x=0.0,
-            y=0.0,
-            z=0.0,
-            vx=vx,
-            vy=vy,
-            vz=vz,
-            afx=0.0,
-            afy=0.0,
-            afz=0.0,
-            yaw=0.0,
-            yaw_rate=0.0,
-        )
+        sock = self._sock
+        record = self._record
         while True:
             try:
-                data, addr = self._sock.recvfrom(65535)
+                data, peer = sock.recvfrom(65535)
             except TimeoutError:
                 break
-            peer = addr
-            if self._record:
+            if record:
                 self._raw.append(data)
-            for msg in self._wanted(data):
-                mid = msg.get_msgId()
-                if mid == MSG_HEARTBEAT and not asked:
-                    asked = True
-                    out = codec.encode(
-                        "COMMAND_LONG",
-                        target_system=msg.get_srcSystem(),
-                        target_component=msg.get_srcComponent(),
-                        command=511,
-                        confirmation=0,
-                        param1=float(MSG_LOCAL_POSITION_NED),
-                        param2=1e6 / self._rate,
-                        param3=0.0,
-                        param4=0.0,
-                        param5=0.0,
-                        param6=0.0,
-                        param7=0.0,
-                    )
-                    self._sock.sendto(out, peer)
-                elif mid == MSG_LOCAL_POSITION_NED:
-                    stamp = int(msg.time_boot_ms)
-                    res.positions += 1
-                    res.last_time_boot_ms = stamp
-                    answer.time_boot_ms = stamp  # one message object, re-stamped
-                    answer.target_system = msg.get_srcSystem()
-                    answer.target_component = msg.get_srcComponent()
-                    self._sock.sendto(codec.send(answer), peer)
-                    res.setpoints_sent += 1
-                    if stamp >= until_time_boot_ms:
-                        return res
+            i, n = 0, len(data)
+            while i < n:
+                length = frame_length(data[i : i + 3])
+                if length is None or i + length > n:
+                    break
+                if data[i] != 0xFD:  # MAVLink 1: never a position from sim-bridge
+                    i += length
+                    continue
+                mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+                if mid == MSG_LOCAL_POSITION_NED:
+                    plen = data[i + 1]
+                    frame = data[i : i + length]
+                    if 4 <= plen <= _POS_LEN and _crc_ok(frame, 10 + plen, _POS_CRC_EXTRA):
+                        (stamp,) = _U32.unpack_from(frame, 10)
+                        res.positions += 1
+                        res.last_time_boot_ms = stamp
+                        sock.sendto(self._answer(stamp, frame[5], frame[6]), peer)
+                        res.setpoints_sent += 1
+                        if stamp >= until_time_boot_ms:
+                            return res
+                elif mid == MSG_HEARTBEAT and not asked:
+                    msg = codec.receive_frame(data[i : i + length])
+                    if msg is not None:
+                        asked = True
+                        sock.sendto(self._interval_command(msg), peer)
+                i += length
         return res
