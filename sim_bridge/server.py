@@ -37,6 +37,8 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import select
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -45,7 +47,7 @@ from typing import Any
 from pydantic import Field
 
 from companion.config import StrictModel
-from companion.io import LinkClosedError
+from companion.io import Direction, LinkClosedError
 from companion.io.udp import UdpLink
 from companion.link.endpoints import Endpoint
 from companion.scenario.models import Scenario
@@ -55,6 +57,92 @@ from sim_bridge.session import SessionConfig, SitlSession
 __all__ = ["ServerConfig", "ServerStats", "serve"]
 
 logger = logging.getLogger(__name__)
+
+#: longest a lockstep wait blocks the thread before the event loop gets a turn (signals,
+#: the MQTT publisher, the other links), wall s
+_BLOCK_SLICE_S = 0.02
+
+
+class _SimUdpLink(UdpLink):
+    """A :class:`UdpLink` that sends frames already encoded (:meth:`SitlSession.outgoing`)
+    and whose socket the lockstep loop can also read synchronously.
+
+    Lockstep is a ping-pong with one peer: nothing else is due while the loop waits for its
+    answer, and a round trip through the event loop (selector, reader callback, inbox
+    future, task wake-up) costs more than the simulation step. :meth:`pump` blocks in
+    ``select`` on the socket (at most ``timeout_s``) and hands every waiting datagram to the
+    link's own receive path, exactly as the event loop's reader would (same counters, same
+    peer learning, same inbox), so :meth:`drain` then returns them in arrival order.
+    """
+
+    _pump_sock: socket.socket | None = None
+
+    async def _open(self) -> None:
+        await super()._open()
+        transport = self._transport
+        assert transport is not None
+        # a second handle on the same socket (non-blocking, as the loop's): asyncio's
+        # transport exposes only a restricted wrapper, whose dup() is a real socket
+        self._pump_sock = transport.get_extra_info("socket").dup()
+
+    def _shutdown(self) -> None:
+        sock, self._pump_sock = self._pump_sock, None
+        if sock is not None:
+            sock.close()
+        super()._shutdown()
+
+    def pump(self, timeout_s: float) -> int:
+        """Wait up to ``timeout_s`` (blocking) for datagrams; take in all that are waiting."""
+        sock = self._pump_sock
+        if sock is None:
+            raise LinkClosedError(self.name)
+        if timeout_s > 0.0:
+            ready, _, _ = select.select((sock,), (), (), timeout_s)
+            if not ready:
+                return 0
+        n = 0
+        while True:
+            try:
+                data, addr = sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return n
+            except OSError as exc:
+                self._on_os_error(exc)
+                return n
+            self._on_datagram(data, addr)
+            n += 1
+
+    def send_frames_nowait(self, frames: list[bytes], max_write: int = 1400) -> int:
+        """:meth:`send_batch_nowait` for frames the session has encoded (and numbered)."""
+        if not self.is_open:
+            raise LinkClosedError(self.name, self.error)
+        if not frames:
+            return 0
+        stats = self.stats
+        if not self._can_send():
+            stats.tx_dropped += len(frames)
+            return 0
+        hook = self.raw_hook
+        sent = 0
+        start = 0
+        size = 0
+        n = len(frames)
+        for j in range(n + 1):
+            flen = len(frames[j]) if j < n else 0
+            if j > start and (j == n or size + flen > max_write):
+                chunk = frames[start:j]
+                if self._write(b"".join(chunk)):
+                    sent += len(chunk)
+                    stats.tx_frames += len(chunk)
+                    stats.tx_bytes += size
+                    if hook is not None:
+                        for f in chunk:
+                            hook(Direction.OUT, f)
+                else:
+                    stats.tx_dropped += len(chunk)
+                start, size = j, 0
+            size += flen
+        return sent
 
 
 class ServerConfig(StrictModel):
@@ -127,7 +215,7 @@ async def serve(
     stop = stop or asyncio.Event()
     stats = ServerStats()
     links = [
-        UdpLink(endpoint=ep, codec=sess.codec(i), name=f"link{i}", queue_size=5000)
+        _SimUdpLink(endpoint=ep, codec=sess.codec(i), name=f"link{i}", queue_size=5000)
         for i, ep in enumerate(endpoints)
     ]
     publisher = MqttPublisher(config=config.mqtt) if config.mqtt is not None else None
@@ -144,29 +232,32 @@ async def serve(
                     sess.receive_message(i, msg)
 
         async def wait_answer(timeout_s: float) -> bool:
-            """Wait (wall time) until the last position sent on the lockstep link is answered."""
-            loop = asyncio.get_running_loop()
-            deadline = loop.time() + timeout_s
+            """Wait (wall time) until the last position sent on the lockstep link is answered.
+
+            The socket is read synchronously (:meth:`_SimUdpLink.pump`) in slices of at
+            most ``_BLOCK_SLICE_S``; between slices the event loop runs, so a stop request,
+            the MQTT publisher and the other links are served while a peer is slow.
+            """
+            lock_link = links[0]
+            deadline = time.monotonic() + timeout_s
             while True:
                 take_in()
                 if sess.lockstep_answered:
                     return True
-                remaining = deadline - loop.time()
+                remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
-                try:
-                    async with asyncio.timeout(remaining):  # cheaper than wait_for
-                        msg = await links[0].receive()
-                except TimeoutError:
-                    return False
-                sess.receive_message(0, msg)
+                if not lock_link.pump(min(remaining, _BLOCK_SLICE_S)):
+                    await asyncio.sleep(0)
+                    if stop.is_set():
+                        return False
 
         def flush() -> None:
-            per_link: dict[int, list[Any]] = {}
-            for i, msg in sess.outgoing_messages():
-                per_link.setdefault(i, []).append(msg)
-            for i, msgs in per_link.items():
-                links[i].send_batch_nowait(msgs)
+            per_link: dict[int, list[bytes]] = {}
+            for i, frame in sess.outgoing():
+                per_link.setdefault(i, []).append(frame)
+            for i, frames in per_link.items():
+                links[i].send_frames_nowait(frames)
             for payload in sess.take_payloads():
                 if publisher is not None:
                     publisher.offer(payload)  # never waits: a latest-value slot
@@ -192,12 +283,17 @@ async def serve(
                         )
                         first = False
                         if not await wait_answer(limit):
+                            if stop.is_set():
+                                break
                             stats.lockstep_timeouts += 1
                             sess.disengage_lockstep()
                             wall0, sim0 = loop.time(), sess.t_s
                         else:
                             stats.lockstep_frames += 1
                             wall0, sim0 = loop.time(), sess.t_s
+                            # the event loop's turn (signals, MQTT, the other links): the
+                            # answer was read without it
+                            await asyncio.sleep(0)
                     else:
                         due = wall0 + (sess.t_s + config.frame_s - sim0) / config.speed
                         delay = due - loop.time()

@@ -8,7 +8,12 @@ quadrotor, the wind and the scenario's moving obstacles. It speaks bytes:
 ``receive(link, datagram)`` decodes with that link's codec (bad frames are counted per
 link and dropped) and hands the messages to the autopilot; ``advance(t_s)`` moves
 simulated time; ``outgoing()`` encodes what the autopilot queued into ``(link, frame)``
-pairs. The asyncio server (:mod:`sim_bridge.server`) only moves those bytes between
+pairs (unsigned links by :class:`~sim_bridge.wire.FrameEncoder`, pymavlink's bytes at a
+fraction of the cost, each message packed once however many links it goes to; signed
+links by their codec, which owns the signing state). Frames for a link come from
+``outgoing()`` only: it numbers them.
+
+The asyncio server (:mod:`sim_bridge.server`) only moves those bytes between
 sockets and paces time, so a whole session runs in a unit test with no sockets at all.
 The world's obstacles go out with the telemetry (OBSTACLE_DISTANCE, OBSTACLE_DISTANCE_3D,
 ADSB_VEHICLE for moving transponders: :mod:`sim_bridge.broadcast`), and as MQTT payloads
@@ -39,6 +44,7 @@ from sim_bridge.autopilot.px4 import Px4Personality
 from sim_bridge.broadcast import BroadcastConfig, ObstacleBroadcaster
 from sim_bridge.vehicle.quadrotor import QuadrotorPlant
 from sim_bridge.wind import build_wind
+from sim_bridge.wire import FrameEncoder
 
 __all__ = ["LinkCounters", "PersonalityName", "SessionConfig", "SitlSession"]
 
@@ -102,6 +108,7 @@ class _Lockstep:
 class _Links:
     codecs: dict[int, MavlinkCodec] = field(default_factory=dict)
     counters: dict[int, LinkCounters] = field(default_factory=dict)
+    encoders: dict[int, FrameEncoder] = field(default_factory=dict)  # the unsigned links
 
 
 class SitlSession:
@@ -149,6 +156,10 @@ class SitlSession:
                 timestamp_source=(self._signing_time if key is not None else None),
             )
             self._links.counters[i] = LinkCounters()
+            if key is None:
+                self._links.encoders[i] = FrameEncoder(
+                    system_id=config.sitl.system_id, component_id=config.sitl.component_id
+                )
             self.autopilot.link(i)  # every configured link streams telemetry from boot
         self._lock = _Lockstep(link=lockstep_link)
 
@@ -222,8 +233,23 @@ class SitlSession:
         return out
 
     def outgoing(self) -> list[tuple[int, bytes]]:
-        """:meth:`outgoing_messages` encoded by each link's codec: (link, frame)."""
-        return [(lk, self._links.codecs[lk].send(m)) for lk, m in self.outgoing_messages()]
+        """:meth:`outgoing_messages` encoded for each link: (link, frame)."""
+        links = self._links
+        encoders = links.encoders
+        payloads: dict[int, bytes | None] = {}  # id(message) -> payload, packed once
+        out: list[tuple[int, bytes]] = []
+        for lk, m in self.outgoing_messages():
+            enc = encoders.get(lk)
+            if enc is None:
+                out.append((lk, links.codecs[lk].send(m)))
+                continue
+            key = id(m)
+            if key in payloads:
+                payload = payloads[key]
+            else:
+                payload = payloads[key] = enc.payload(m)
+            out.append((lk, enc.frame(m, payload)))
+        return out
 
     @property
     def lockstep_engaged(self) -> bool:

@@ -1,0 +1,158 @@
+"""MAVLink 2 framing for sim-bridge's telemetry: pymavlink's bytes, without its per-call cost.
+
+Theory of operation
+-------------------
+pymavlink packs a message in two steps: the generated ``pack`` puts the fields through
+the message's ``struct`` format (``unpacker``), then the generic ``MAVLink_message._pack``
+builds a header object, a bytearray, a CRC object and the frame. The second step costs
+more than the first and more than the simulation of a telemetry message. A
+:class:`FrameEncoder` does the same thing directly: the payload with the class's own
+``unpacker`` and fields in its own wire order (``ordered_fieldnames``, arrays expanded to
+``array_lengths``, ``char`` fields from the raw bytes pymavlink keeps in ``_<name>_raw``),
+MAVLink 2's trailing-zero truncation (at least one byte stays), the 10-byte header and the
+CRC-16/MCRF4XX over header and payload plus the message's CRC-extra (pymavlink's own
+``x25crc``). One encoder is one sender: it numbers its frames ``0, 1, ... 255, 0``.
+
+Unsigned frames only: a signed link keeps pymavlink's packing (the codec), which owns the
+signing state. The output is pymavlink's byte for byte; the tests hold every message sim-bridge
+sends to that, and a class whose first message does not match is packed by pymavlink for
+good (a safety net for a future pymavlink, never expected to trigger).
+
+:meth:`FrameEncoder.payload` is split from :meth:`FrameEncoder.frame` so that a message sent
+on several links (the world's broadcasts) is packed once and only framed per link.
+"""
+
+from __future__ import annotations
+
+import operator
+import struct
+from collections.abc import Callable
+from typing import Any, Final
+
+from companion.link.codec import dialect
+
+__all__ = ["FrameEncoder"]
+
+_HEADER: Final = struct.Struct("<BBBBBBBHB")
+_CRC: Final = struct.Struct("<H")
+_x25crc: Final[Any] = dialect.x25crc
+_mcrf4xx: Final[Any] = getattr(dialect, "mcrf4xx", None)  # fastcrc's, when installed
+
+Payload = Callable[[Any], bytes]
+
+
+def _crc(data: bytes) -> int:
+    if _mcrf4xx is not None:
+        return int(_mcrf4xx(data, 0xFFFF))
+    return int(_x25crc(data).crc)
+
+
+_CRC_EXTRA: dict[type, bytes] = {}
+
+
+def _crc_extra(cls: Any) -> bytes:
+    extra = _CRC_EXTRA.get(cls)
+    if extra is None:
+        extra = _CRC_EXTRA[cls] = bytes((cls.crc_extra,))
+    return extra
+
+
+def _payload_packer(cls: Any) -> Payload:
+    """``msg -> payload bytes`` for one generated message class (its ``pack``'s arguments)."""
+    types = dict(zip(cls.fieldnames, cls.fieldtypes, strict=True))
+    names: list[str] = []
+    arrays: list[tuple[int, int]] = []  # (position in names, length) of numeric arrays
+    for name, length in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True):
+        if types[name] == "char":
+            names.append(f"_{name}_raw")
+        else:
+            if length:
+                arrays.append((len(names), length))
+            names.append(name)
+    pack = cls.unpacker.pack
+    if len(names) == 1:
+        only = operator.attrgetter(names[0])
+        if arrays:
+            n = arrays[0][1]
+            return lambda m: bytes(pack(*only(m)[:n]))
+        return lambda m: bytes(pack(only(m)))
+    get = operator.attrgetter(*names)
+    if not arrays:
+        return lambda m: bytes(pack(*get(m)))
+    where = dict(arrays)
+
+    def packed(m: Any) -> bytes:
+        flat: list[Any] = []
+        for i, v in enumerate(get(m)):
+            n = where.get(i)
+            if n is None:
+                flat.append(v)
+            else:
+                flat.extend(v[:n])
+        return bytes(pack(*flat))
+
+    return packed
+
+
+class FrameEncoder:
+    """MAVLink 2 frames (unsigned) from one sender; see the module notes."""
+
+    def __init__(self, *, system_id: int, component_id: int) -> None:
+        if not 1 <= system_id <= 255 or not 0 <= component_id <= 255:
+            raise ValueError(f"bad ids {system_id}/{component_id}")
+        self.system_id = system_id
+        self.component_id = component_id
+        self.seq = 0
+        self._packers: dict[type, Payload | None] = {}  # None: pymavlink packs this class
+        self._mav: Any = dialect.MAVLink(None, system_id, component_id)
+
+    def payload(self, msg: Any) -> bytes | None:
+        """The truncated payload of ``msg``, or None when pymavlink must pack it."""
+        cls = type(msg)
+        packers = self._packers
+        packer = packers[cls] if cls in packers else self._adopt(cls, msg)
+        if packer is None:
+            return None
+        raw = packer(msg)
+        return raw.rstrip(b"\x00") or raw[:1]
+
+    def frame(self, msg: Any, payload: bytes | None) -> bytes:
+        """The next frame carrying ``msg`` (``payload`` from :meth:`payload`)."""
+        seq = self.seq
+        self.seq = (seq + 1) & 0xFF
+        if payload is None:
+            mav = self._mav
+            mav.seq = seq
+            data: bytes = msg.pack(mav)
+            return data
+        cls = type(msg)  # not msg.id: BATTERY_STATUS and STATUSTEXT have a field "id"
+        mid = cls.id
+        head = _HEADER.pack(
+            0xFD, len(payload), 0, 0, seq, self.system_id, self.component_id,
+            mid & 0xFFFF, mid >> 16,
+        )  # fmt: skip
+        body = head + payload
+        return body + _CRC.pack(_crc(body[1:] + _crc_extra(cls)))
+
+    def encode(self, msg: Any) -> bytes:
+        return self.frame(msg, self.payload(msg))
+
+    def _adopt(self, cls: type, msg: Any) -> Payload | None:
+        """Build the class's packer and check it once against pymavlink's whole frame."""
+        try:
+            packer: Payload | None = _payload_packer(cls)
+            assert packer is not None
+            raw = packer(msg)
+        except (AttributeError, KeyError, TypeError, ValueError, struct.error):
+            packer = None
+        else:
+            ref = dialect.MAVLink(None, self.system_id, self.component_id)
+            ref.seq = self.seq
+            theirs = bytes(msg.pack(ref))
+            seq = self.seq
+            mine = self.frame(msg, raw.rstrip(b"\x00") or raw[:1])
+            self.seq = seq
+            if mine != theirs:
+                packer = None
+        self._packers[cls] = packer
+        return packer

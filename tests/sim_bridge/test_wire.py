@@ -1,0 +1,106 @@
+"""FrameEncoder: pymavlink's frames byte for byte, for every message of the dialect."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.link.codec import MavlinkCodec, dialect
+from sim_bridge import wire
+from sim_bridge.wire import FrameEncoder
+
+_INT_RANGE = {
+    "int8_t": (-128, 127),
+    "uint8_t": (0, 255),
+    "int16_t": (-32768, 32767),
+    "uint16_t": (0, 65535),
+    "int32_t": (-(2**31), 2**31 - 1),
+    "uint32_t": (0, 2**32 - 1),
+    "int64_t": (-(2**63), 2**63 - 1),
+    "uint64_t": (0, 2**64 - 1),
+}
+CLASSES = sorted(dialect.mavlink_map.values(), key=lambda c: c.id)
+
+
+def _value(ftype: str, length: int, draw_int, draw_float):
+    if ftype == "char":
+        return bytes(draw_int(0x20, 0x7E) for _ in range(draw_int(0, length or 1)))
+    if ftype in ("float", "double"):
+        one = draw_float
+    else:
+        lo, hi = _INT_RANGE[ftype]
+
+        def one():
+            return draw_int(lo, hi)
+
+    if length:
+        return [one() for _ in range(length)]
+    return one()
+
+
+def _message(cls, draw_int, draw_float):
+    lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+    args = [
+        _value(t, lengths[n], draw_int, draw_float)
+        for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True)
+    ]
+    return cls(*args)
+
+
+def _reference(msg, seq: int, sysid: int = 1, compid: int = 1) -> bytes:
+    mav = dialect.MAVLink(None, sysid, compid)
+    mav.seq = seq
+    return bytes(msg.pack(mav))
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.msgname)
+def test_every_message_of_the_dialect_frames_as_pymavlink_does(cls):
+    enc = FrameEncoder(system_id=1, component_id=1)
+    zeros = _message(cls, lambda lo, hi: max(lo, 0) if lo <= 0 <= hi else lo, lambda: 0.0)
+    ones = _message(cls, lambda lo, hi: min(hi, 1), lambda: 1.5)
+    for seq, msg in enumerate((zeros, ones, zeros)):
+        assert enc.encode(msg) == _reference(msg, seq)
+    assert enc._packers[cls] is not None  # the fast path, not the fallback
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_random_field_values_frame_as_pymavlink_does(data):
+    cls = data.draw(st.sampled_from(CLASSES))
+    msg = _message(
+        cls,
+        lambda lo, hi: data.draw(st.integers(lo, hi)),
+        lambda: data.draw(st.floats(width=32, allow_nan=False)),
+    )
+    seq = data.draw(st.integers(0, 255))
+    enc = FrameEncoder(system_id=data.draw(st.integers(1, 255)), component_id=158)
+    enc.seq = seq
+    assert enc.encode(msg) == _reference(msg, seq, enc.system_id, 158)
+    assert enc.seq == (seq + 1) & 0xFF
+
+
+def test_frames_decode_and_sequence_wraps():
+    enc = FrameEncoder(system_id=3, component_id=7)
+    rx = MavlinkCodec(system_id=255, component_id=190)
+    hb = dialect.MAVLink_heartbeat_message(2, 12, 29, 0, 3, 3)
+    frames = [enc.encode(hb) for _ in range(300)]
+    msgs = rx.receive_datagram(b"".join(frames))
+    assert len(msgs) == 300
+    assert rx.stats.lost == 0
+    assert [m.get_seq() for m in msgs[254:258]] == [254, 255, 0, 1]
+    assert (msgs[0].get_srcSystem(), msgs[0].get_srcComponent()) == (3, 7)
+
+
+def test_a_class_that_does_not_match_is_packed_by_pymavlink(monkeypatch):
+    monkeypatch.setattr(wire, "_payload_packer", lambda cls: lambda m: b"\x01\x02")
+    enc = FrameEncoder(system_id=1, component_id=1)
+    msg = dialect.MAVLink_system_time_message(123, 456)
+    assert enc.encode(msg) == _reference(msg, 0)
+    assert enc._packers[type(msg)] is None
+    assert enc.encode(msg) == _reference(msg, 1)
+
+
+def test_bad_ids_are_refused():
+    with pytest.raises(ValueError, match="bad ids"):
+        FrameEncoder(system_id=0, component_id=1)
