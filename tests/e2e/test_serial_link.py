@@ -7,7 +7,8 @@ MAVLink frames (a UART delivers any split; sim-bridge's UDP reader takes whole f
 datagram), and every datagram from sim-bridge is written to the master as it came.
 sim-bridge runs in lockstep, so the flight's pace is set by the answers that come back
 through the serial line. Checked: HEARTBEAT discovery, telemetry in, setpoints out, and
-the vehicle flown in OFFBOARD.
+the vehicle flown in OFFBOARD, with line noise (random bytes, frames with a broken CRC)
+between the vehicle's frames all along: counted by the companion, no real frame lost to it.
 
 A pty does not pace bytes at the baud rate (termios keeps the value, the kernel ignores
 it), so this checks the framing, the raw mode and the event-loop plumbing, not bandwidth.
@@ -17,7 +18,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
+import random
 import time
 import tty
 from typing import Any
@@ -66,6 +69,10 @@ class PtyUdpBridge:
         self._txbuf = bytearray()
         self._loop: asyncio.AbstractEventLoop | None = None
         self.port = 0
+        self.noise = False
+        self.noise_injected = 0
+        self._datagrams = 0
+        self._rng = random.Random(3)
 
     async def __aenter__(self) -> PtyUdpBridge:  # noqa: PYI034
         self._loop = asyncio.get_running_loop()
@@ -98,9 +105,22 @@ class PtyUdpBridge:
 
     def from_udp(self, data: bytes, addr: Any) -> None:
         self._sim = addr
-        for m in self._down_codec.receive_datagram(data):
+        msgs = self._down_codec.receive_datagram(data)
+        for m in msgs:
             if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                 self.vehicle_modes.append(int(m.custom_mode))
+        self._datagrams += 1
+        if self.noise and msgs and self._datagrams % 10 == 0:
+            # line noise before this datagram's frames: random bytes, and a frame whose CRC
+            # broke on the way; the real frames after them must still get through. (No stray
+            # start byte in the noise: a false 0xFD claims a length and, as in the MAVLink C
+            # library and pymavlink, the frames inside that length are dropped with it; in
+            # lockstep that loses the position the vehicle waits on. See the report.)
+            junk = bytes(b for b in self._rng.randbytes(40) if b not in (0xFD, 0xFE))
+            bad = bytearray(msgs[0].get_msgbuf())
+            bad[-2] ^= 0xFF
+            data = junk + bytes(bad) + data
+            self.noise_injected += 1
         if self._txbuf:
             self._txbuf += data
             return
@@ -135,6 +155,7 @@ async def test_companion_flies_over_a_serial_pty(tmp_path):
         with reaped(comp):
             # the daemon has the line once its HEARTBEAT comes out of the master side
             await wait_for(lambda: bridge.up.get("HEARTBEAT", 0) > 0, 20, "companion HEARTBEAT")
+            bridge.noise = True
             t0 = time.monotonic()
             sim = start_sim_bridge(
                 f"udpout:127.0.0.1:{bridge.port}",
@@ -156,11 +177,16 @@ async def test_companion_flies_over_a_serial_pty(tmp_path):
     assert bridge.codec.stats.bad_crc == 0
     assert bridge.codec.stats.garbage_bytes == 0
     assert stats["lockstep_frames"] > 1000
-    assert stats["lockstep_timeouts"] == 0
+    assert stats["lockstep_timeouts"] == 0  # no position lost to the noise
     assert PX4_OFFBOARD in bridge.vehicle_modes
     with contextlib.suppress(KeyError):
         print(f"serial: {stats['frames']} frames in {wall:.1f} s wall")
     # telemetry in and setpoints out, as the companion recorded them
+    # the noise was seen, counted and skipped by the companion's stream parser
+    assert bridge.noise_injected > 200
+    rx_counters = json.loads(text.split("counters: ", 1)[1].splitlines()[0])["mavlink_rx"]
+    assert rx_counters["bad_crc"] >= bridge.noise_injected
+    assert rx_counters["garbage_bytes"] > bridge.noise_injected
     records, st, undecoded = read_tlog(tlog)
     assert st.bad_records == 0
     assert undecoded == 0
