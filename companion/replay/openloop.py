@@ -42,6 +42,7 @@ for bit, type mask, stamp). The recorded gains (k_a, k_b, zeta) are compared lik
 
 from __future__ import annotations
 
+import copy
 import math
 import struct
 from dataclasses import dataclass, field
@@ -95,6 +96,7 @@ _GAIN_NAMES: Final = ("k_a", "k_b", "zeta")
 DATAGRAM_BYTES: Final = 1400
 
 Gains = tuple[float, float, float, float, float, float]
+_Saved = tuple[Any, Any, Any, Any, Any]
 
 
 def _f32(x: float) -> float:
@@ -104,6 +106,17 @@ def _f32(x: float) -> float:
     except OverflowError:
         return math.copysign(math.inf, x)
     return v
+
+
+def same_setpoint(recorded: MavMessage, ours: MavMessage) -> bool:
+    """Is ``ours`` what ``recorded`` is, field for field as sent (float32)?"""
+    if any(int(getattr(recorded, f)) != int(getattr(ours, f)) for f in _SP_INT_FIELDS):
+        return False
+    for f in _SP_FLOAT_FIELDS:
+        a, b = float(getattr(recorded, f)), _f32(float(getattr(ours, f)))
+        if not (a == b or (math.isnan(a) and math.isnan(b))):
+            return False
+    return True
 
 
 @dataclass(frozen=True, slots=True)
@@ -161,11 +174,7 @@ class DiffStats:
 
     def add_setpoint(self, recorded: MavMessage, ours: MavMessage) -> None:
         self.compared += 1
-        exact = all(int(getattr(recorded, f)) == int(getattr(ours, f)) for f in _SP_INT_FIELDS)
-        for f in _SP_FLOAT_FIELDS:
-            a, b = float(getattr(recorded, f)), _f32(float(getattr(ours, f)))
-            if not (a == b or (math.isnan(a) and math.isnan(b))):
-                exact = False
+        exact = same_setpoint(recorded, ours)
         for i, (fv, fa) in enumerate((("vx", "afx"), ("vy", "afy"), ("vz", "afz"))):
             dv = _f32(float(getattr(ours, fv))) - float(getattr(recorded, fv))
             da = _f32(float(getattr(ours, fa))) - float(getattr(recorded, fa))
@@ -239,6 +248,7 @@ class ReplayResult:
     obstacles_parsed: int = 0
     obstacle_ids: set[str] = field(default_factory=set)
     planner_errors: list[str] = field(default_factory=list)
+    late_intake_decisions: int = 0  # recorded decisions that had taken in more (see notes)
 
 
 class _SessionRun:
@@ -370,8 +380,17 @@ class _SessionRun:
                     while upto < len(backlog) and backlog[upto].record <= end:
                         upto += 1
                     break
+        self._take_in(backlog[upto - 1].record)
+
+    def _take_in(self, last_record: int) -> None:
+        """Handle the received messages up to record ``last_record`` (inclusive)."""
+        backlog = self.backlog
         tracker = self.tracker
-        for ev in backlog[:upto]:
+        upto = 0
+        for ev in backlog:
+            if ev.record > last_record:
+                break
+            upto += 1
             t = ev.t_us / 1e6
             if t < self.handled_s:
                 t = self.handled_s
@@ -508,16 +527,10 @@ class _SessionRun:
                 pending = None
             anchor = pending if pending is not None else ev
             self._catch_up(stamp)
-            if t < self.handled_s:
-                t = self.handled_s
-            tr = self.tracker
-            dec = self._decide(
-                anchor.record,
-                anchor.t_us,
-                t,
-                tr.to_vehicle_state(t),
-                tr.age_s(Part.LOCAL_POSITION, t),
-            )
+            saved = self._save() if pending is not None and self.backlog else None
+            dec = self._decide_recorded(anchor, t)
+            if saved is not None and pending is not None:
+                dec = self._late_intake(saved, pending, anchor, t, dec)
             if pending is not None:
                 self._compare(pending.msg, dec)
             self._compare_gain(0, msg, dec)
@@ -527,6 +540,69 @@ class _SessionRun:
                 which = DIAGNOSTIC_NAMES.index(name)
                 if which < len(_GAIN_NAMES):
                     self._compare_gain(which, msg, dec_now)
+
+    def _decide_recorded(self, anchor: Event, t: float) -> ReplayDecision:
+        t = max(t, self.handled_s)
+        tr = self.tracker
+        return self._decide(
+            anchor.record,
+            anchor.t_us,
+            t,
+            tr.to_vehicle_state(t),
+            tr.age_s(Part.LOCAL_POSITION, t),
+        )
+
+    def _late_intake(
+        self, saved: _Saved, pending: Event, anchor: Event, t: float, dec: ReplayDecision
+    ) -> ReplayDecision:
+        """The daemon may have taken in more than the position's datagram before deciding.
+
+        Its receive task takes in everything queued before it yields, so on a busy machine
+        a decision can see datagrams received after the position. The log shows what was
+        received before each decision, not what had been taken in: when the decision does
+        not reproduce the recorded setpoint, take in one more received datagram and decide
+        again from the same planner state, until it does or nothing received is left
+        (then the last try stands). Only where the log has the setpoint to check against.
+        """
+        first = dec
+        while self.backlog and not same_setpoint(pending.msg, dec.setpoint):
+            self._undo(dec)
+            self._restore(saved)
+            self._take_in(self._datagram_end(self.backlog[0].record))
+            dec = self._decide_recorded(anchor, t)
+        if dec is not first and same_setpoint(pending.msg, dec.setpoint):
+            self.out.late_intake_decisions += 1
+        return dec
+
+    def _save(self) -> _Saved:
+        pl, c = self.setup.planner, self.control
+        # the planner's and the loop's memory between decisions (all of it, small)
+        return (
+            copy.deepcopy(pl._s),  # noqa: SLF001 - a snapshot to decide again from
+            copy.copy(pl.diagnostics),
+            c._last,  # noqa: SLF001
+            c._last_planned_ms,  # noqa: SLF001
+            copy.deepcopy(c.stats),
+        )
+
+    def _restore(self, saved: _Saved) -> None:
+        pl, c = self.setup.planner, self.control
+        pl._s = copy.deepcopy(saved[0])  # noqa: SLF001
+        pl.diagnostics = copy.copy(saved[1])
+        c._last = saved[2]  # noqa: SLF001
+        c._last_planned_ms = saved[3]  # noqa: SLF001
+        c.stats = copy.deepcopy(saved[4])
+
+    def _undo(self, dec: ReplayDecision) -> None:
+        out = self.out
+        assert out.decisions
+        assert out.decisions[-1] is dec
+        out.decisions.pop()
+        out.by_reason[dec.reason] -= 1
+        self.summary.decisions -= 1
+        if dec.reason in ("planned", "feed_lost_capped"):
+            out.planned_steps -= 1
+            self.summary.planned_steps -= 1
 
     def _flush_pending(self) -> None:
         """A recorded setpoint without diagnostics: a decision without a position."""

@@ -108,6 +108,7 @@ def summarize(
         "obstacle_messages": result.obstacle_messages,
         "obstacles_parsed": result.obstacles_parsed,
         "obstacle_ids": len(result.obstacle_ids),
+        "late_intake_decisions": result.late_intake_decisions,
         "planner_errors": result.planner_errors[:10],
         "warnings": warnings,
         "outputs": outputs or {},
