@@ -9,7 +9,10 @@ control loop on each fresh LOCAL_POSITION_NED; ``control`` plans once per fresh 
 or at least ``min_rate_hz`` by the wall clock (the watchdog: a stale position then brakes
 and holds), ticks the engagement machine, and sends what it queued (heartbeat, telemetry
 requests, mode and arming commands, setpoints); ``mqtt`` feeds the obstacle store when a
-broker is configured; ``stop`` ends everything on SIGINT/SIGTERM.
+broker is configured; ``stop`` ends everything on SIGINT/SIGTERM. A link that closes by
+itself (a USB UART unplugged) is reopened by ``rx`` with back-off (0.5 s doubling to 5 s)
+while ``control`` keeps deciding (nothing is sent meanwhile): the daemon does not crash,
+and the engagement machine, seeing the autopilot's HEARTBEAT stop, holds.
 
 Pacing follows the vehicle: each setpoint is stamped with the ``time_boot_ms`` of the
 position it was planned from, and the planner steps in the vehicle's time, so the daemon
@@ -49,7 +52,7 @@ from typing import Any
 
 from companion.control import ControlLoop, Decision, Reason
 from companion.geo import ned_to_global
-from companion.io import Direction, MessageLink, open_link
+from companion.io import Direction, LinkClosedError, MessageLink, TransportError, open_link
 from companion.io.keys import read_signing_key
 from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
 from companion.io.systemd import Notifier
@@ -74,6 +77,8 @@ OBSTACLE_MESSAGES = frozenset({11037, 330, 246})  # OBSTACLE_DISTANCE_3D, _DISTA
 FEED_SOURCE_MQTT = "mqtt"
 FEED_SOURCE_MAVLINK = "mavlink"
 _BRAKE_REASONS = frozenset({Reason.STALE_POSITION, Reason.PLANNER_ERROR})
+#: reopening a link that closed by itself: first wait, longest wait (doubling), s
+REOPEN_BACKOFF_S = (0.5, 5.0)
 #: MAV_COMP_ID_LOG: the component the record-only frames (obstacles used) come from
 RECORDER_COMPONENT_ID = 155
 #: the tlog's first record names the scenario flown: STATUSTEXT "FPID mission: <name>"
@@ -90,6 +95,7 @@ class ServiceStats:
     setpoints_sent: int = 0
     brakes: int = 0
     watchdog_wakeups: int = 0
+    link_losses: int = 0  # the link closed by itself (device gone) and was reopened
     engage_events: list[str] = field(default_factory=list)
 
 
@@ -206,6 +212,7 @@ class CompanionService:
                 "plans": s.plans,
                 "setpoints_sent": s.setpoints_sent,
                 "brakes": s.brakes,
+                "link_losses": s.link_losses,
             },
             "mavlink_rx": self.codec.stats.as_dict(),
         }
@@ -271,6 +278,11 @@ class CompanionService:
                     msg = await link.receive()
             except TimeoutError:
                 continue
+            except LinkClosedError as exc:
+                if stop.is_set():
+                    return
+                await self._reopen(link, stop, exc)
+                continue
             now = self._clock()
             self.stats.messages_in += 1
             self.engage.handle(msg, now)
@@ -279,6 +291,33 @@ class CompanionService:
                 self._wake.set()
             elif mid in OBSTACLE_MESSAGES:
                 self._obstacle_message(msg, now)
+
+    async def _reopen(self, link: MessageLink, stop: asyncio.Event, exc: LinkClosedError) -> None:
+        """The link closed by itself (a USB UART unplugged, a pty gone): open it again, with
+        back-off, until it opens or the daemon stops. Meanwhile nothing can be sent (the
+        autopilot's offboard-loss failsafe takes over) and the engagement machine sees the
+        autopilot's HEARTBEAT go silent, so it holds; the daemon itself keeps running."""
+        self.stats.link_losses += 1
+        logger.error("link %s lost (%r): reopening it", link.name, exc.cause or exc)
+        delay = REOPEN_BACKOFF_S[0]
+        failures = 0
+        while not stop.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), delay)
+            if stop.is_set():
+                return
+            try:
+                await link.__aenter__()
+            except TransportError as err:
+                failures += 1
+                if failures == 1 or failures % 10 == 0:
+                    logger.warning(
+                        "link %s: cannot reopen yet (%d tries): %s", link.name, failures, err
+                    )
+                delay = min(delay * 2.0, REOPEN_BACKOFF_S[1])
+                continue
+            logger.info("link %s reopened after %d failed tries", link.name, failures)
+            return
 
     def _obstacle_message(self, msg: Any, now: float) -> None:
         """OBSTACLE_DISTANCE(_3D) and ADSB_VEHICLE into the store (bad ones are counted)."""
@@ -319,7 +358,8 @@ class CompanionService:
             out = self.engage.drain()
             out.extend(self._extra)
             self._extra.clear()
-            link.send_batch_nowait(out)
+            if link.is_open:  # not while a lost link is being reopened
+                link.send_batch_nowait(out)
             if self._to_record is not None:
                 self._record_obstacles(*self._to_record)
                 self._to_record = None
@@ -329,7 +369,7 @@ class CompanionService:
                 self.notifier.watchdog()
                 next_watchdog = now + self.notifier.watchdog_interval_s
         # stopping: brake, so the vehicle holds instead of flying the last setpoint
-        if self._was_streaming and self.engage.should_stream():
+        if self._was_streaming and self.engage.should_stream() and link.is_open:
             now = self._clock()
             d = self.control.decide(None, float("inf"), ObstacleSet.empty(), feed_lost=False)
             stamp = self.engage.vehicle.local.time_boot_ms if self.engage.vehicle.local else 0

@@ -23,7 +23,10 @@ import os
 import random
 import time
 import tty
+from pathlib import Path
 from typing import Any
+
+import pytest
 
 from companion.link.codec import MavlinkCodec
 from tests.e2e.harness import (
@@ -84,13 +87,32 @@ class PtyUdpBridge:
         return self
 
     async def __aexit__(self, *exc: object) -> None:
+        self.unplug()
+        if self._udp is not None:
+            self._udp.close()
+
+    def unplug(self) -> None:
+        """Close both sides of the pty: to the companion, its UART is gone."""
+        if self.master < 0:
+            return
         assert self._loop is not None
         self._loop.remove_reader(self.master)
         self._loop.remove_writer(self.master)
-        if self._udp is not None:
-            self._udp.close()
         os.close(self.master)
         os.close(self.slave)
+        self.master = self.slave = -1
+        self._txbuf.clear()
+
+    def plug(self) -> None:
+        """A new pty pair (a new device node, as after a USB adapter re-enumerates)."""
+        assert self._loop is not None
+        self.master, self.slave = os.openpty()
+        tty.setraw(self.slave)
+        os.set_blocking(self.master, False)
+        self.path = os.ttyname(self.slave)
+        self.codec = MavlinkCodec(system_id=252, component_id=1)
+        self.up = {}
+        self._loop.add_reader(self.master, self._from_pty)
 
     def _from_pty(self) -> None:
         try:
@@ -105,6 +127,8 @@ class PtyUdpBridge:
 
     def from_udp(self, data: bytes, addr: Any) -> None:
         self._sim = addr
+        if self.master < 0:
+            return  # unplugged: the bytes go nowhere
         msgs = self._down_codec.receive_datagram(data)
         for m in msgs:
             if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
@@ -197,3 +221,70 @@ async def test_companion_flies_over_a_serial_pty(tmp_path):
     moving = [m for m in tx if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED" and not is_brake(m)]
     assert len(moving) > 500
     assert max(m.vx for m in moving) > 2.0  # along the crossing path, +x
+
+
+def _point(link: Path, target: str) -> None:
+    tmp = link.with_suffix(".new")
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(target)
+    tmp.replace(link)  # atomic, as udev updates /dev/serial/by-id
+
+
+@pytest.mark.slow
+async def test_the_uart_goes_away_mid_flight_and_comes_back(tmp_path):
+    """The serial device disappears mid-flight and a new one appears under the same name
+    (a symlink, as /dev/serial/by-id/... is): the daemon does not crash, reopens it with
+    back-off, and takes telemetry again; it does not take the vehicle back by itself."""
+    tlog = tmp_path / "flight.tlog"
+    log = tmp_path / "companion.log"
+    dev = tmp_path / "ttyFC"
+    async with PtyUdpBridge() as bridge:
+        _point(dev, bridge.path)
+        cfg = write_companion_toml(
+            tmp_path / "companion.toml", endpoint=f"serial:{dev}:921600", tlog=tlog
+        )
+        comp = start_companion(cfg, log)
+        with reaped(comp):
+            await wait_for(lambda: bridge.up.get("HEARTBEAT", 0) > 0, 20, "companion HEARTBEAT")
+            sim = start_sim_bridge(
+                f"udpout:127.0.0.1:{bridge.port}", log=tmp_path / "sim_bridge.log", speed=4.0
+            )
+            with reaped(sim):
+                await wait_for(
+                    lambda: bool(bridge.vehicle_modes) and bridge.vehicle_modes[-1] == PX4_OFFBOARD,
+                    40,
+                    "OFFBOARD",
+                )
+                await asyncio.sleep(1.0)
+                bridge.unplug()
+                t_unplug = time.time()
+                dev.unlink()
+                await asyncio.sleep(1.5)
+                bridge.plug()
+                _point(dev, bridge.path)
+                t_plug = time.time()
+                await wait_for(
+                    lambda: bridge.up.get("HEARTBEAT", 0) > 0, 10, "HEARTBEAT on the new device"
+                )
+                t_back = time.time()
+                await asyncio.sleep(2.0)
+                alive = comp.poll() is None
+                stop_process(sim)
+            code = stop_process(comp)
+    text = log.read_text()
+    print(f"uart: unplugged {t_plug - t_unplug:.1f} s, reopened {t_back - t_plug:.2f} s after")
+    assert alive, text[-3000:]
+    assert code == 0, text[-3000:]
+    assert "Traceback" not in text
+    assert "lost" in text
+    assert "reopened" in text
+    assert t_back - t_plug < 6.0  # the back-off tops out at 5 s
+    records, st, _ = read_tlog(tlog)
+    assert st.bad_records == 0
+    rx_after = [r for r in records if not r.sent and r.wall_s > t_back]
+    assert sum(r.msg.get_type() == "LOCAL_POSITION_NED" for r in rx_after) > 50
+    counters = json.loads(text.split("counters: ", 1)[1].splitlines()[0])
+    assert counters["service"]["link_losses"] == 1
+    # PX4 lost its setpoints meanwhile and failed over to RTL; the companion holds (it saw
+    # the HEARTBEAT go silent, or the mode change when it came back): no mode request
+    assert "EngageState.HELD" in text
