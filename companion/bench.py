@@ -22,6 +22,7 @@ from companion.scenario.models import Scenario, load_scenario
 from companion.sim.runner import build_planner, run_scenario
 
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
+_REPLAY_LOG = "ardupilot_copter_real_flight_2015.tlog"
 
 __all__ = ["TARGETS", "bench_planner_step", "machine_info", "run_bench"]
 
@@ -132,6 +133,12 @@ def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[
         )
     out["sitl_lockstep_realtime_factor"] = bench_sitl_lockstep(20.0 if quick else 800.0)
     out.update(bench_daemon(quick=quick))
+    from companion.replay.bench import bench_replay  # noqa: PLC0415
+
+    logs = _PROJECT_ROOT / "tests" / "data" / "tlogs"
+    # the real 2015 flight (75,477 messages); quick: the short mixed v1/v2 SITL log
+    log = "ardupilot_copter_sitl_mixed_v1_v2.tlog" if quick else _REPLAY_LOG
+    out.update(bench_replay(logs / log, quick=quick))
     out["machine"] = machine_info()
     return out
 

@@ -65,6 +65,43 @@ def _parser() -> argparse.ArgumentParser:
     )
     check.add_argument("file", nargs="?", help="TOML file (default: configs/companion.toml)")
 
+    replay = sub.add_parser(
+        "replay", help="run the planner open loop over a recorded flight (.tlog)"
+    )
+    replay.add_argument("file", help="the .tlog to replay")
+    replay.add_argument(
+        "--config",
+        help="companion TOML whose planner is replayed (default: configs/companion.toml)",
+    )
+    replay.add_argument("--out", default="out/replay", help="output folder (default: out/replay)")
+    replay.add_argument("--json", action="store_true", help="one JSON summary object on stdout")
+    pace = replay.add_mutually_exclusive_group()
+    pace.add_argument(
+        "--realtime",
+        action="store_true",
+        help="send the recorded telemetry to --to at the recorded pace (as mavplayback does)",
+    )
+    pace.add_argument(
+        "--speed", type=float, metavar="FACTOR", help="like --realtime, FACTOR times faster"
+    )
+    replay.add_argument(
+        "--to",
+        default="udpout:127.0.0.1:14540",
+        help="endpoint for --realtime/--speed (default: udpout:127.0.0.1:14540)",
+    )
+
+    report = sub.add_parser(
+        "report", help="the paper's figures (PNG) and an index.html from one .tlog"
+    )
+    report.add_argument("file", nargs="?", help="the .tlog (optional with --fis)")
+    report.add_argument("--out", default="out/report", help="output folder (default: out/report)")
+    report.add_argument(
+        "--fis", metavar="TOML", help="also draw the fuzzy rule surfaces (Fig 2) of this file"
+    )
+    report.add_argument(
+        "--config", help="companion TOML for the nominal path, obstacles and limits drawn"
+    )
+
     bench = sub.add_parser("bench", help="measure speed and accuracy on this machine")
     bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
     bench.add_argument(
@@ -239,6 +276,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_run(args)
         if args.command == "demo":
             return _cmd_demo(args)
+        if args.command == "replay":
+            from companion.replay.cli import run_replay_command  # noqa: PLC0415
+
+            return run_replay_command(args)
+        if args.command == "report":
+            from companion.report.cli import run_report_command  # noqa: PLC0415
+
+            return run_report_command(args)
     except ConfigError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT

@@ -37,6 +37,9 @@ def test_bench_quick_json_has_every_key(capsys):
     assert r["e2e_obstacles_used"] >= 100
     assert 40 <= r["e2e_setpoint_rate_hz"] <= 60
     assert r["demo_wall_s"] > 0
+    assert r["replay_msgs_per_s"] > 0
+    assert r["replay_vs_pymavlink"] > 0
+    assert r["replay_messages"] == 7120  # SOURCES.md's count for the quick run's log
     assert r["machine"]["cpus"] >= 1
 
 
