@@ -400,9 +400,11 @@ class CompanionService:
         if self.tlog is not None and state is not None:
             # written after the setpoint went out (_control): it is not on the hot path
             self._to_record = (obstacles, d.time_boot_ms, now)
-        if eng.should_stream() and eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
+        # every tick: the planner's setpoint while streaming, PX4's keep-alive brake while
+        # HELD (so the pilot can hand the vehicle back by switching to OFFBOARD), else none
+        if eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
             self.stats.setpoints_sent += 1
-            self._was_streaming = True
+            self._was_streaming = self._was_streaming or eng.should_stream()
         if state is not None:
             self._diagnostics(d)
 

@@ -116,9 +116,11 @@ def start_sim_bridge(
     duration_s: float | None = None,
     mqtt_url: str | None = None,
     config: Path | None = None,
+    extra_endpoints: list[str] | None = None,
 ) -> subprocess.Popen[bytes]:
     cmd = [sys.executable, "-m", "sim_bridge.cli", "--scenario", scenario, "--stats"]
-    cmd += ["--endpoint", endpoint]
+    for e in [endpoint, *(extra_endpoints or [])]:
+        cmd += ["--endpoint", e]
     if config is not None:
         cmd += ["--config", str(config)]
     if lockstep:

@@ -286,5 +286,20 @@ async def test_the_uart_goes_away_mid_flight_and_comes_back(tmp_path):
     counters = json.loads(text.split("counters: ", 1)[1].splitlines()[0])
     assert counters["service"]["link_losses"] == 1
     # PX4 lost its setpoints meanwhile and failed over to RTL; the companion holds (it saw
-    # the HEARTBEAT go silent, or the mode change when it came back): no mode request
+    # the HEARTBEAT go silent, or the mode change when it came back) and leaves the vehicle
+    # to the pilot: PX4 keep-alive brakes only, no mode request of its own
     assert "EngageState.HELD" in text
+    held_at = min(
+        r.wall_s
+        for r in rx_after
+        if r.msg.get_type() == "HEARTBEAT" and r.msg.custom_mode != PX4_OFFBOARD
+    )
+    late = [
+        r.msg
+        for r in records
+        if r.sent
+        and r.msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED"
+        and r.wall_s > held_at + 0.1
+    ]
+    assert late
+    assert all(is_brake(m) for m in late)
