@@ -2,15 +2,31 @@
 
 Configuration (:func:`load_report_config`): with ``--config`` the companion TOML and the
 scenario it names give the nominal path, the workspace, the scenario's obstacles, the
-limits and the vehicle radius. Without it the default configuration
-(``configs/companion.toml``) gives the limits and the vehicle radius, and the nominal path
-and the workspace too when the log was recorded by the companion (a foreign vehicle did
-not fly the default mission). If even that cannot be loaded, they are omitted.
+limits and the vehicle radius. Without it, when the log names the scenario flown (the
+daemon's ``FPID mission: <name>`` record), that scenario, found by name only
+(``configs/scenarios/<name>.toml``; a name that is not a plain file name is refused),
+gives the nominal path, the workspace, the limits and the vehicle radius. Otherwise (no
+mission in the log, or a name that does not resolve: the report says so) the default
+configuration (``configs/companion.toml``) gives the limits and the vehicle radius, and
+the nominal path and the workspace too when the log was recorded by the companion (a
+foreign vehicle did not fly the default mission). If even that cannot be loaded, they are
+omitted.
 
-Obstacles (:func:`obstacle_tracks`): the scenario's (moved to each position's time with
-:class:`companion.scenario.world.World`, as ``companion demo``'s metrics do) when
-``--config`` names a scenario with obstacles; else those reported in the log
-(:mod:`companion.report.data`).
+Obstacles (:func:`obstacle_tracks`), the first that applies:
+
+1. ``--config`` names a scenario with obstacles: the scenario's, moved to each position's
+   time with :class:`companion.scenario.world.World` (as ``companion demo``'s metrics do:
+   the simulated truth);
+2. the log holds the daemon's obstacle record: the obstacle set its planner used, with
+   the real ids and sizes (MQTT-fed, static and MAVLink-fed alike), between snapshots as
+   :mod:`companion.report.data` says (membership of the last snapshot, centres
+   interpolated or moved on with the recorded velocity, nothing after an obstacle left
+   the set);
+3. the obstacles reported in the log (OBSTACLE_DISTANCE_3D points, ADSB_VEHICLE with a
+   guessed radius).
+
+A scenario named only by the log's mission does not give obstacles: its movers are a
+simulation's, and its static obstacles are in the record when the daemon used them.
 
 Summary (:func:`summarize`), per window: the whole log, and, for the companion's own logs,
 "companion in control" (position samples recorded after its first setpoint: the window
@@ -24,6 +40,7 @@ radius).
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -35,7 +52,7 @@ from companion.errors import ConfigError
 from companion.planner.limits import GRAVITY_MPS2, GeofenceConfig, LimitsConfig
 from companion.planner.paths import build_path
 from companion.report.data import FlightData, FloatArray, ObstacleTrack
-from companion.scenario.models import Scenario, load_scenario
+from companion.scenario.models import Scenario, load_scenario, resolve_scenario_path
 from companion.scenario.world import World
 from companion.settings import load_companion_config
 
@@ -46,11 +63,14 @@ __all__ = [
     "load_report_config",
     "nominal_path_points",
     "obstacle_tracks",
+    "resolve_mission",
     "summarize",
     "tilt_at_positions",
 ]
 
 _GAINS = (("k_a", "FPID_KA"), ("k_b", "FPID_KB"), ("zeta", "FPID_ZETA"))
+#: a mission name from a log is looked up only as a plain file name under configs/scenarios
+_MISSION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,16 +89,55 @@ class ReportConfig:
         return self.scenario.workspace if self.scenario is not None and self.draw_path else None
 
 
+def resolve_mission(name: str) -> tuple[Scenario | None, str]:
+    """The scenario a log's mission record names, and where it came from; or None and why
+    not. Only ``configs/scenarios/<name>.toml`` is looked at (the name comes from a file)."""
+    if not _MISSION_NAME.fullmatch(name) or name.endswith(".toml"):
+        return None, "not a plain scenario name"
+    folder = (config_dir() / "scenarios").resolve()
+    path = resolve_scenario_path(name).resolve()
+    if path.parent != folder:
+        return None, "not a plain scenario name"
+    if not path.is_file():
+        return None, f"no {path}"
+    try:
+        sc = load_scenario(path)
+    except ConfigError as exc:
+        return None, f"{path} does not load ({exc})"
+    if sc.name != name:
+        return None, f"{path} is scenario {sc.name!r}, not {name!r}"
+    return sc, str(path)
+
+
 def load_report_config(
-    path: str | Path | None, *, recorded_by_companion: bool
+    path: str | Path | None, *, recorded_by_companion: bool, mission: str | None = None
 ) -> tuple[ReportConfig, list[str]]:
-    """The overlay and notes on it. An explicit file that is bad raises ConfigError."""
+    """The overlay and notes on it (``mission``: the scenario name the log's mission record
+    gives). An explicit file that is bad raises ConfigError."""
     notes: list[str] = []
     if path is not None:
         cfg = load_companion_config(path)
         sc = load_scenario(cfg.mission.scenario)
         src = f"{path} (scenario {sc.name})"
+        if mission is not None and mission != sc.name:
+            notes.append(
+                f"the log says mission {mission!r} was flown, but --config's scenario is "
+                f"{sc.name!r}: its nominal path, obstacles and limits are drawn"
+            )
         return ReportConfig(src, sc, sc.limits, sc.planner.vehicle_radius_m, True, True), notes
+    if mission is not None:
+        msc, where = resolve_mission(mission)
+        if msc is not None:
+            src = f"scenario {msc.name} ({where}), named by the log's mission record"
+            return (
+                ReportConfig(src, msc, msc.limits, msc.planner.vehicle_radius_m, False, True),
+                notes,
+            )
+        notes.append(
+            f"the log names mission {mission!r}, which does not resolve to a scenario "
+            f"({where}): the default configuration's limits and nominal path are used "
+            "instead (give --config for the right ones)"
+        )
     default = config_dir() / "companion.toml"
     try:
         cfg = load_companion_config(default)
@@ -128,6 +187,11 @@ def obstacle_tracks(data: FlightData, cfg: ReportConfig) -> tuple[list[ObstacleT
             for j, o in enumerate(sc.obstacles)
         ]
         return tracks, f"the scenario's ({sc.name}), moved in the log's time"
+    if data.record_tracks:
+        return list(data.record_tracks), (
+            f"recorded by the companion: the obstacle set its planner used "
+            f"({data.record_snapshots} snapshots, {len(data.record_tracks)} ids)"
+        )
     if data.obstacle_tracks:
         kinds = sorted({o.source for o in data.obstacle_tracks})
         return list(data.obstacle_tracks), "reported in the log (" + ", ".join(kinds) + ")"

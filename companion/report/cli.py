@@ -17,7 +17,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from companion.errors import ConfigError
-from companion.report.analysis import load_report_config, obstacle_tracks, summarize
+from companion.report.analysis import (
+    ReportConfig,
+    load_report_config,
+    obstacle_tracks,
+    summarize,
+)
 from companion.report.data import FlightData, NotATlogError, read_flight
 from companion.report.figures import FigureEntry, render_flight, render_rule_surfaces
 from companion.report.html import ReportPage, write_index
@@ -51,6 +56,7 @@ class ReportResult:
     figures: list[FigureEntry]
     data: FlightData | None = None
     notes: list[str] = field(default_factory=list)
+    config: ReportConfig | None = None
 
     @property
     def drawn(self) -> list[FigureEntry]:
@@ -101,17 +107,33 @@ def make_report(
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: list[FigureEntry] = []
     notes: list[str] = []
+    result_cfg: ReportConfig | None = None
     page = ReportPage(title="Flight report", figures=figures, notes=notes)
     if fuzzy is not None and fis is not None:
         figures.append(render_rule_surfaces(fuzzy, out_dir, dpi, str(fis)))
     if data is not None:
         cfg, cfg_notes = load_report_config(
-            config, recorded_by_companion=data.recorded_by_companion
+            config, recorded_by_companion=data.recorded_by_companion, mission=data.mission
         )
         notes.extend(cfg_notes)
+        if len(set(data.missions)) > 1:
+            notes.append(
+                "the log holds several daemon sessions with different missions ("
+                + ", ".join(dict.fromkeys(data.missions))
+                + f"): the first, {data.mission!r}, gives the nominal path and limits"
+            )
         tracks, source = obstacle_tracks(data, cfg)
+        if data.record_incomplete:
+            notes.append(
+                f"{data.record_incomplete} incomplete obstacle record snapshot(s) (a lost "
+                "frame or a cut log) were dropped, not guessed at"
+            )
+        result_cfg = cfg
         page.title = f"Flight report: {data.path.name}"
         page.data, page.config, page.obstacle_source = data, cfg, source
+        page.obstacle_kind = tracks[0].source if tracks else ""
+        if page.obstacle_kind not in ("record", "scenario"):
+            page.obstacle_kind = "log" if tracks else ""
         page.windows = summarize(data, cfg, tracks)
         if not data.has_position:
             notes.append(
@@ -122,7 +144,7 @@ def make_report(
     elif fis is not None:
         page.title = f"Fuzzy rule surfaces: {fis.name}"
     index = write_index(page, out_dir)
-    return ReportResult(index, figures, data, notes)
+    return ReportResult(index, figures, data, notes, result_cfg)
 
 
 def run_report_command(args: argparse.Namespace) -> int:

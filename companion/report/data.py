@@ -41,6 +41,40 @@ Obstacles in the log
     its track has radius 0; an ADS-B report is a centre with the parser's radius. The
     distance of each report is from the vehicle's position at that time (interpolated).
 
+The obstacle record (what the planner used)
+    The daemon writes the obstacle set each plan used into its own tlog only, from the
+    recorder's component (:data:`RECORDER_COMPONENT_ID`, MAV_COMP_ID_LOG):
+    ``NAMED_VALUE_INT FPID_OBN`` opens a snapshot, DEBUG_VECT ``OBP/OBV/OBS<k>`` give each
+    obstacle's centre, velocity and size, STATUSTEXT ``FPID obstacle <k>: <id>`` the ids
+    (:mod:`companion.obstacles.record`; :class:`~companion.obstacles.record.ObstacleRecordReader`
+    decodes them). A snapshot's time is its plan's ``time_boot_ms`` (the position sample the
+    plan used) in the report's time. The recorder writes a snapshot only when the set
+    changed, at most ``record.obstacles_hz`` (5 Hz by default, on the daemon's clock) and at
+    once for an id never recorded before. So, between snapshots:
+
+    * *membership* is the last snapshot at or before the time (the set was unchanged, or
+      changed so shortly before the next snapshot that the rate limit held it back): an
+      obstacle missing from a snapshot has expired (or left the feed) from that snapshot
+      on and has no distance until a snapshot holds it again; before the first snapshot
+      nothing is known;
+    * *position*: linear between the obstacle's two recorded centres when the next snapshot
+      still holds it (exact for a constant-velocity mover, never beyond the two recorded
+      points), else the last recorded centre moved on with its recorded velocity
+      (its last interval before it expires, or the log's last snapshot);
+    * *size*: the radius and half height of the snapshot in effect;
+    * the last snapshot of a daemon session holds until the daemon's last record in the
+      log (its last message sent), and a new session (another ``FPID mission:`` record)
+      starts with nothing known.
+
+    Positions in a snapshot are as the feed last reported them (the store does not
+    extrapolate), so a recorded centre can lag its snapshot's time by up to one feed
+    period; values are float32.
+
+The mission
+    The daemon's first record in a tlog is a STATUSTEXT ``FPID mission: <scenario name>``
+    from the recorder's component (:data:`MISSION_PREFIX`); :attr:`FlightData.missions`
+    lists the names in file order (an appended file can hold several sessions).
+
 The result, :class:`FlightData`, holds plain arrays; :mod:`companion.report.analysis`
 adds the configuration (nominal path, scenario obstacles, limits) and the summary.
 """
@@ -62,16 +96,21 @@ from companion.geo import global_to_ned, ned_to_global
 from companion.io.tlog import LINK_SENT, TlogStats, iter_tlog
 from companion.link.codec import MavlinkCodec
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
+from companion.obstacles.record import COUNT_NAME, ObstacleRecordReader
+from companion.planner.types import ObstacleSet
 
 __all__ = [
     "FILL_GAP_S",
     "GAIN_NAMES",
+    "MISSION_PREFIX",
     "REBOOT_BACKSTEP_S",
+    "RECORDER_COMPONENT_ID",
     "FlightData",
     "NotATlogError",
     "ObstacleTrack",
     "Series",
     "read_flight",
+    "record_tracks",
 ]
 
 FloatArray = NDArray[np.float64]
@@ -84,6 +123,13 @@ REBOOT_BACKSTEP_S: Final = 1.0
 _FORWARD_JUMP_S: Final = 300.0
 #: The companion's planner state (NAMED_VALUE_FLOAT names, companion/service.py).
 GAIN_NAMES: Final = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
+
+#: The daemon's record-only frames come from this component (companion/service.py) ...
+RECORDER_COMPONENT_ID: Final = 155
+#: ... and the first names the scenario flown (companion/service.py)
+MISSION_PREFIX: Final = "FPID mission: "
+#: kept only from the recorder's component (the obstacle record, the mission)
+_RECORD_TYPES: Final = frozenset({"NAMED_VALUE_INT", "DEBUG_VECT", "STATUSTEXT"})
 
 _CLOCK_TYPES: Final = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE"})
 _KEPT_TYPES: Final = _CLOCK_TYPES | {
@@ -99,7 +145,12 @@ _KEPT_TYPES: Final = _CLOCK_TYPES | {
 }
 #: Types that carry the vehicle's time_boot_ms when the vehicle, or the companion, sends them.
 _STAMPED_TYPES: Final = frozenset(
-    {"NAMED_VALUE_FLOAT", "SET_POSITION_TARGET_LOCAL_NED", "OBSTACLE_DISTANCE_3D"}
+    {
+        "NAMED_VALUE_FLOAT",
+        "NAMED_VALUE_INT",
+        "SET_POSITION_TARGET_LOCAL_NED",
+        "OBSTACLE_DISTANCE_3D",
+    }
 )
 _MAV_AUTOPILOT_INVALID: Final = 8
 _MAV_TYPE_GCS: Final = 6
@@ -135,7 +186,9 @@ class ObstacleTrack:
 
     ``distance_m`` is from the vehicle's centre to the obstacle's surface (negative inside),
     ``source`` says where the track came from ("OBSTACLE_DISTANCE_3D", "ADSB_VEHICLE",
-    "scenario").
+    "scenario", "record"). A recorded track is sampled at every position time; where the
+    obstacle was not in the set in effect its centre and distance are NaN. Its radius and
+    half height are those in effect at its closest approach.
     """
 
     id: str
@@ -181,11 +234,21 @@ class FlightData:
     first_companion_setpoint_record: int | None = None
     obstacle_tracks: list[ObstacleTrack] = field(default_factory=list)
     obstacle_reports: dict[str, int] = field(default_factory=dict)  # by message type
+    # the obstacle record (module notes): snapshots decoded, dropped incomplete, tracks
+    record_snapshots: int = 0
+    record_incomplete: int = 0
+    record_tracks: list[ObstacleTrack] = field(default_factory=list)
+    missions: list[str] = field(default_factory=list)  # "FPID mission:" names, file order
     home_wgs84: tuple[float, float, float] | None = None
 
     @property
     def has_position(self) -> bool:
         return self.position.count > 0
+
+    @property
+    def mission(self) -> str | None:
+        """The scenario the log says was flown (its first mission record), or None."""
+        return self.missions[0] if self.missions else None
 
     @property
     def recorded_by_companion(self) -> bool:
@@ -334,7 +397,9 @@ def read_flight(path: str | os.PathLike[str]) -> FlightData:
         last_ts = ts
         name = msg.get_type()
         counts[name] += 1
-        if name in keep:
+        if name in keep or (
+            name in _RECORD_TYPES and msg.get_srcComponent() == RECORDER_COMPONENT_ID
+        ):
             kept.append(
                 _Kept(index, ts, ts & 3, (msg.get_srcSystem(), msg.get_srcComponent()), name, msg)
             )
@@ -383,6 +448,10 @@ def _build(
     pose_p: tuple[float, float, float] | None = None
     pose_rpy = (0.0, 0.0, 0.0)
     last_lpn_t = -math.inf
+    reader = ObstacleRecordReader()
+    snaps: list[tuple[float, ObstacleSet | None]] = []  # None: a daemon session starts
+    obn_t = 0.0
+    last_sent_t = -math.inf
     for k in kept:
         m = k.msg
         name = k.name
@@ -398,6 +467,24 @@ def _build(
                 t = clock.stamped(k, m.time_boot_ms)
             else:
                 t = clock.at(k)
+        if k.link == LINK_SENT:
+            last_sent_t = max(last_sent_t, t)
+        if name in _RECORD_TYPES:
+            if k.src[1] != RECORDER_COMPONENT_ID:
+                continue
+            if name == "STATUSTEXT":
+                text = _text(m.text)
+                if text.startswith(MISSION_PREFIX):
+                    if data.missions or snaps:
+                        snaps.append((t, None))
+                    data.missions.append(text[len(MISSION_PREFIX) :].strip())
+                    continue
+            elif name == "NAMED_VALUE_INT" and _text(m.name) == COUNT_NAME:
+                obn_t = t
+            snap = reader.feed(m)
+            if snap is not None:
+                snaps.append((obn_t, snap.obstacles))
+            continue
         if name == "LOCAL_POSITION_NED":
             if not own:
                 continue
@@ -493,6 +580,74 @@ def _build(
     data.obstacle_tracks = [
         _log_track(oid, src, ts, cs, r, hh, data) for oid, (src, ts, cs, r, hh) in tracks.items()
     ]
+    reader.finish()
+    data.record_snapshots = len(reader.snapshots)
+    data.record_incomplete = reader.incomplete
+    if data.record_snapshots and data.has_position:
+        snaps.append((float(np.nextafter(last_sent_t, math.inf)), None))
+        data.record_tracks = record_tracks(snaps, data.position.t, data.position.values)
+
+
+def _text(value: object) -> str:
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    return str(value).split("\x00", 1)[0]
+
+
+def record_tracks(
+    snapshots: list[tuple[float, ObstacleSet | None]], t: FloatArray, pos: FloatArray
+) -> list[ObstacleTrack]:
+    """One track per recorded obstacle id, sampled at the position times ``t`` (positions
+    ``pos``, (n, 3) NED), from ``(time, set)`` snapshots (None: nothing known from then on);
+    membership, position and size between snapshots as the module notes say."""
+    order = sorted(range(len(snapshots)), key=lambda i: snapshots[i][0])
+    snaps = [snapshots[i] for i in order]
+    n_snap = len(snaps)
+    ts = np.array([s[0] for s in snaps], dtype=np.float64)
+    rows: dict[str, tuple[NDArray[np.bool_], FloatArray, FloatArray, FloatArray]] = {}
+    for k, (_, obs) in enumerate(snaps):
+        if obs is None:
+            continue
+        for i, oid in enumerate(obs.ids):
+            row = rows.get(oid)
+            if row is None:
+                row = (
+                    np.zeros(n_snap, bool),
+                    np.full((n_snap, 3), np.nan),
+                    np.full((n_snap, 3), np.nan),
+                    np.full((n_snap, 2), np.nan),
+                )
+                rows[oid] = row
+            row[0][k] = True
+            row[1][k] = obs.center_ned_m[i]
+            row[2][k] = obs.velocity_ned_mps[i]
+            row[3][k] = (obs.radius_m[i], obs.half_height_m[i])
+    j = np.searchsorted(ts, t, side="right") - 1  # the snapshot in effect at each time
+    known = j >= 0
+    jc = np.clip(j, 0, None)
+    jn = np.minimum(jc + 1, n_snap - 1)
+    has_next = known & (jc + 1 < n_snap)
+    span = ts[jn] - ts[jc]
+    dt = (t - ts[jc])[:, None]
+    frac = np.divide(dt, span[:, None], out=np.zeros_like(dt), where=span[:, None] > 0)
+    out: list[ObstacleTrack] = []
+    for oid, (present, c, v, size) in rows.items():
+        here = known & present[jc]
+        if not here.any():
+            continue  # held only while no position was recorded: nothing to measure
+        interp = (here & has_next & present[jn] & (span > 0))[:, None]
+        centre = np.where(interp, c[jc] + (c[jn] - c[jc]) * frac, c[jc] + v[jc] * dt)
+        centre[~here] = np.nan
+        r, hh = size[jc, 0], size[jc, 1]
+        rel = pos - centre
+        rz = rel[:, 2]
+        rz = np.where(rz > hh, rz - hh, np.where(rz < -hh, rz + hh, 0.0))
+        d = np.sqrt(rel[:, 0] ** 2 + rel[:, 1] ** 2 + rz**2) - r
+        d[~here] = np.nan
+        fin = np.isfinite(d)
+        i_min = int(np.argmin(np.where(fin, d, np.inf))) if fin.any() else int(np.argmax(here))
+        out.append(ObstacleTrack(oid, "record", t, centre, float(r[i_min]), float(hh[i_min]), d))
+    return out
 
 
 def _series(rows: list[tuple[float, float, float, float]] | list[tuple[float, float]]) -> Series:

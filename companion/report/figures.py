@@ -157,7 +157,9 @@ def _fig_path(
     for i, tr in enumerate(tracks):
         c = colors[i % len(colors)]
         ct = tr.center_ned_m[_thin(tr.t.size)]
-        moving = bool(np.ptp(tr.center_ned_m, axis=0).max() > 0.05) if tr.t.size else False
+        known = np.isfinite(tr.center_ned_m[:, 0])
+        seen = tr.center_ned_m[known]
+        moving = bool(np.ptp(seen, axis=0).max() > 0.05) if seen.shape[0] else False
         j = _closest_index(tr)
         cj = tr.center_ned_m[j]
         if moving:
@@ -419,8 +421,9 @@ def render_flight(
             FigureEntry(
                 "fig09_12",
                 title,
-                skipped="no obstacles: none reported in the log (OBSTACLE_DISTANCE_3D, "
-                "ADSB_VEHICLE) and no --config scenario with obstacles",
+                skipped="no obstacles: no obstacle record of the companion, none reported "
+                "in the log (OBSTACLE_DISTANCE_3D, ADSB_VEHICLE) and no --config scenario "
+                "with obstacles",
             )
         )
     else:

@@ -16,7 +16,7 @@ from companion.report.analysis import ReportConfig, WindowStats
 from companion.report.data import FlightData
 from companion.report.figures import FigureEntry
 
-__all__ = ["ReportPage", "write_index"]
+__all__ = ["OBSTACLE_NOTES", "ReportPage", "write_index"]
 
 _STYLE = """
 body { font-family: sans-serif; margin: 2em; max-width: 1400px; }
@@ -41,6 +41,7 @@ class ReportPage:
     config: ReportConfig | None = None
     windows: list[WindowStats] = field(default_factory=list)
     obstacle_source: str = ""
+    obstacle_kind: str = ""  # "record" | "scenario" | "log" | "" (none)
 
 
 def _e(x: object) -> str:
@@ -112,6 +113,14 @@ def _summary_rows(page: ReportPage) -> list[tuple[str, list[str]]]:
     ids: list[str] = []
     for w in wins:
         ids.extend(i for i in w.min_clearance_by_obstacle_m if i not in ids)
+
+    def closest(oid: str) -> float:  # the last window's (the companion's) closest first
+        for w in reversed(wins):
+            if oid in w.min_clearance_by_obstacle_m:
+                return w.min_clearance_by_obstacle_m[oid]
+        return math.inf
+
+    ids.sort(key=closest)
     if ids:
         row("min clearance, all obstacles (m)", [_num(w.min_clearance_m, 3) for w in wins])
         for oid in ids:
@@ -181,9 +190,42 @@ def _log_rows(page: ReportPage) -> list[tuple[str, str]]:
             "obstacle reports",
             ", ".join(f"{k} {v:,}" for k, v in d.obstacle_reports.items()) or "none",
         ),
+        (
+            "obstacle record (FPID_OBN snapshots), incomplete dropped",
+            f"{d.record_snapshots:,}, {d.record_incomplete:,}",
+        ),
         ("obstacles drawn", page.obstacle_source or "none"),
+        (
+            "mission (the log's FPID mission record)",
+            ", ".join(dict.fromkeys(d.missions)) or "none",
+        ),
         ("configuration", page.config.source if page.config else "none"),
     ]
+
+
+#: index.html's note on the obstacles, by where they came from (ReportPage.obstacle_kind)
+OBSTACLE_NOTES = {
+    "record": (
+        "Obstacles: the set the companion's planner used, from its obstacle record in the "
+        "tlog (real ids and sizes, whatever fed them: MQTT, MAVLink, the configuration). "
+        "The record is written only when the set changes, at most at its rate (5 Hz by "
+        "default): between snapshots an obstacle exists while the last snapshot holds it "
+        "(one missing from a snapshot has expired: no distance until it comes back), its "
+        "centre is interpolated between its two recorded centres, or moved on with its "
+        "recorded velocity when the next snapshot no longer holds it; the last snapshot "
+        "holds until the companion's last message in the log. Recorded centres are as the "
+        "feed last reported them, so they can lag the truth by a feed period or more; with "
+        "--config the scenario's simulated truth is drawn instead."
+    ),
+    "scenario": (
+        "Obstacles: the --config scenario's, moved in the log's time (a simulation's truth)."
+    ),
+    "log": (
+        "Obstacles: as reported in the log (OBSTACLE_DISTANCE_3D: a point on the surface, "
+        "radius 0; ADSB_VEHICLE: a centre with a guessed radius); the log has no obstacle "
+        "record of the companion."
+    ),
+}
 
 
 def write_index(page: ReportPage, out_dir: Path) -> Path:
@@ -219,6 +261,9 @@ def write_index(page: ReportPage, out_dir: Path) -> Path:
                 "consecutive position samples (noisy). 'companion in control': position samples "
                 "recorded after the companion's first setpoint.</p>"
             )
+            note = OBSTACLE_NOTES.get(page.obstacle_kind)
+            if note:
+                parts.append(f"<p class='note' id='obstacle-source'>{_e(note)}</p>")
         else:
             parts.append(
                 "<p class='skipped'>No position data (LOCAL_POSITION_NED or "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import builtins
+import dataclasses
 import json
 import re
 import struct
@@ -126,9 +127,12 @@ def test_crossing_summary_matches_demo_metrics(crossing_flight: Path, crossing_d
 def test_crossing_without_config_uses_the_obstacles_in_the_log(
     crossing_flight: Path, crossing_data
 ) -> None:
-    """From the tlog alone: OBSTACLE_DISTANCE_3D points give the same closest clearance."""
+    """From the log's reports (as for a log without the companion's obstacle record, which
+    the report prefers: tests/report/test_record.py): OBSTACLE_DISTANCE_3D points give the
+    same closest clearance."""
     metrics = json.loads((crossing_flight / "metrics.json").read_text())
-    data = crossing_data
+    assert crossing_data.record_tracks
+    data = dataclasses.replace(crossing_data, record_tracks=[])
     cfg, _ = load_report_config(None, recorded_by_companion=True)
     tracks, source = obstacle_tracks(data, cfg)
     assert "OBSTACLE_DISTANCE_3D" in source
