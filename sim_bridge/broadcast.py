@@ -334,6 +334,21 @@ def _rotation_body_to_ned(q_wxyz: FloatArray) -> FloatArray:
     )
 
 
+def _vector(v: ArrayLike, n: int) -> FloatArray | None:
+    """``v`` as a float64 array of shape ``(n,)``, or None unless it is one and finite.
+
+    Called every frame with the plant's own arrays: those are checked with plain floats
+    (a few numpy calls on 3 elements cost more than the rest of a frame's broadcasts).
+    """
+    a = v if isinstance(v, np.ndarray) and v.dtype == np.float64 else np.asarray(v, np.float64)
+    if a.shape != (n,):
+        return None
+    for c in a.tolist():
+        if not math.isfinite(c):
+            return None
+    return a
+
+
 def _callsign(obstacle_id: str, icao: int) -> bytes:
     s = "".join(ch for ch in obstacle_id.upper() if "A" <= ch <= "Z" or "0" <= ch <= "9")
     return (s[:8] or f"OBS{icao:05X}"[:8]).encode("ascii")
@@ -431,15 +446,17 @@ class ObstacleBroadcaster:
             raise BroadcastError(f"t_s = {t_s!r}: must be finite and >= 0")
         if t_s < self._t_s:
             raise BroadcastError(f"time went back: {t_s} < {self._t_s}")
-        p = np.asarray(position_ned_m, dtype=np.float64)
-        q = np.asarray(quaternion_wxyz, dtype=np.float64)
-        if p.shape != (3,) or not np.isfinite(p).all():
-            raise BroadcastError(f"position_ned_m: a finite 3-vector, got {p!r}")
-        if q.shape != (4,) or not np.isfinite(q).all() or not np.linalg.norm(q) > 1e-9:
-            raise BroadcastError(f"quaternion_wxyz: a finite non-zero 4-vector, got {q!r}")
+        p = _vector(position_ned_m, 3)
+        if p is None:
+            raise BroadcastError(f"position_ned_m: a finite 3-vector, got {position_ned_m!r}")
+        q = _vector(quaternion_wxyz, 4)
+        if q is None or not math.sqrt(sum(c * c for c in q.tolist())) > 1e-9:
+            raise BroadcastError(
+                f"quaternion_wxyz: a finite non-zero 4-vector, got {quaternion_wxyz!r}"
+            )
         self._t_s = t_s
         due = self._schedule.due(t_s)
-        if not due:
+        if not due:  # most frames: nothing more to do
             return BroadcastOutput()
         msgs: list[Any] = []
         payload: bytes | None = None

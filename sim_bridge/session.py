@@ -36,7 +36,7 @@ from pydantic import Field
 
 from companion.config import StrictModel
 from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
-from companion.scenario.models import Scenario
+from companion.scenario.models import BouncingMotion, Scenario
 from companion.scenario.world import World
 from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
 from sim_bridge.autopilot.core import Autopilot, Personality, SitlConfig
@@ -129,7 +129,13 @@ class SitlSession:
         x0, y0, z0 = scenario.start_position()
         p0 = (x0, y0, 0.0) if config.start_on_ground else (x0, y0, z0)
         self.plant = QuadrotorPlant.from_config(None, initial_position_ned_m=p0, seed=scenario.seed)
-        self.world = World(scenario.obstacles, scenario.workspace)
+        self._world = World(scenario.obstacles, scenario.workspace)
+        # movers in closed form (lines, circles) are a function of time alone: the world is
+        # evaluated when it is read, not every tick; bouncing ones are integrated in steps,
+        # so their result depends on the steps taken: those are advanced every tick
+        self._world_t = 0.0
+        lazy = not any(isinstance(o.motion, BouncingMotion) for o in scenario.obstacles)
+        self._lazy_world = lazy
         self._extra = extra_telemetry
         self.broadcaster = ObstacleBroadcaster.for_obstacles(
             scenario.obstacles, config=config.broadcast, home=config.sitl.home
@@ -143,7 +149,7 @@ class SitlSession:
             self.plant,
             build_wind(scenario.wind, scenario.seed),
             _personality(config.personality),
-            world_step=self.world.advance_to,
+            world_step=self._note_world_time if lazy else self._world.advance_to,
         )
         key = bytes.fromhex(config.signing_key_hex) if config.signing_key_hex else None
         self._links = _Links()
@@ -167,6 +173,17 @@ class SitlSession:
     @property
     def t_s(self) -> float:
         return self.autopilot.t_s
+
+    @property
+    def world(self) -> World:
+        """The scenario's obstacles at the simulated time now."""
+        world = self._world
+        if self._lazy_world and world.t_s != self._world_t:
+            world.advance_to(self._world_t)
+        return world
+
+    def _note_world_time(self, t_s: float) -> None:
+        self._world_t = t_s
 
     def codec(self, link: int) -> MavlinkCodec:
         return self._links.codecs[link]

@@ -118,6 +118,10 @@ class Navigator:
     return_phase: int = 0  # 0 climb, 1 cruise, 2 land
     home_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where RETURN goes
     mode_started_s: float = 0.0
+    # the last hold/takeoff target and what it was made from: it is asked for every tick
+    # and changes only with the mode (targets are values: nobody writes into them)
+    _fixed_key: tuple[object, ...] | None = None
+    _fixed: TargetLocalNed | None = None
 
     def enter(self, mode: NavMode, state: PlantState, t_s: float) -> None:
         self.mode = mode
@@ -133,10 +137,18 @@ class Navigator:
         if m is NavMode.SETPOINT:
             return self.setpoint
         if m in (NavMode.HOLD, NavMode.BRAKE, NavMode.IDLE):
-            return TargetLocalNed(position_m=np.array(self.hold_ned_m))
+            key: tuple[object, ...] = (NavMode.HOLD, self.hold_ned_m)
+            if key != self._fixed_key or self._fixed is None:
+                self._fixed_key = key
+                self._fixed = TargetLocalNed(position_m=np.array(self.hold_ned_m))
+            return self._fixed
         if m is NavMode.TAKEOFF:
-            hx, hy, _ = self.hold_ned_m
-            return TargetLocalNed(position_m=np.array((hx, hy, self.takeoff_down_m)))
+            key = (NavMode.TAKEOFF, self.hold_ned_m, self.takeoff_down_m)
+            if key != self._fixed_key or self._fixed is None:
+                hx, hy, _ = self.hold_ned_m
+                self._fixed_key = key
+                self._fixed = TargetLocalNed(position_m=np.array((hx, hy, self.takeoff_down_m)))
+            return self._fixed
         if m is NavMode.LAND:
             hx, hy, _ = self.hold_ned_m
             return TargetLocalNed(
@@ -484,19 +496,19 @@ class Autopilot:
         return int(version()) if callable(version) else 0
 
     def global_position(self) -> tuple[float, float, float]:
-        p = self.state.position_ned_m
+        px, py, pz = self.state.position_ned_m.tolist()
         h = self.config.home
         return ned_to_global(
-            float(p[0]),
-            float(p[1]),
-            float(p[2]),
+            float(px),
+            float(py),
+            float(pz),
             h.latitude_deg,
             h.longitude_deg,
             h.altitude_amsl_m,
         )
 
     def euler(self) -> tuple[float, float, float]:
-        w, x, y, z = (float(c) for c in self.state.quaternion_wxyz)
+        w, x, y, z = (float(c) for c in self.state.quaternion_wxyz.tolist())
         roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
         pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
         yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
@@ -557,22 +569,17 @@ class Autopilot:
         return mav.MAVLink_attitude_message(self.time_boot_ms, r, p, y, 0.0, 0.0, 0.0)
 
     def _attitude_quaternion(self) -> Any:
-        w, x, y, z = (float(c) for c in self.state.quaternion_wxyz)
+        w, x, y, z = (float(c) for c in self.state.quaternion_wxyz.tolist())
         return mav.MAVLink_attitude_quaternion_message(
             self.time_boot_ms, w, x, y, z, 0.0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]
         )
 
     def local_position(self) -> Any:
         st = self.state
-        p, v = st.position_ned_m, st.velocity_ned_mps
+        px, py, pz = st.position_ned_m.tolist()
+        vx, vy, vz = st.velocity_ned_mps.tolist()
         return mav.MAVLink_local_position_ned_message(
-            self.time_boot_ms,
-            float(p[0]),
-            float(p[1]),
-            float(p[2]),
-            float(v[0]),
-            float(v[1]),
-            float(v[2]),
+            self.time_boot_ms, float(px), float(py), float(pz), float(vx), float(vy), float(vz)
         )
 
     def _global_position_int(self) -> Any:

@@ -28,16 +28,19 @@ class Schedule:
 
     defaults: dict[int, float]
     _streams: dict[int, _Stream] = field(default_factory=dict)
+    _next_s: float = -math.inf  # no stream is due before this (the earliest next_due_s)
 
     def __post_init__(self) -> None:
         for msg_id, interval in self.defaults.items():
             if interval > 0:
                 self._streams[msg_id] = _Stream(interval, 0.0)
+        self._next_s = -math.inf
 
     def set_interval_us(self, msg_id: int, interval_us: float, now_s: float) -> bool:
         """Apply SET_MESSAGE_INTERVAL; False when the value is not one the command allows."""
         if not math.isfinite(interval_us):
             return False
+        self._next_s = -math.inf  # recomputed by the next due()
         if interval_us == -1:
             self._streams.pop(msg_id, None)
             return True
@@ -60,10 +63,16 @@ class Schedule:
     def due(self, now_s: float) -> list[int]:
         """Message ids due at ``now_s`` (each advanced past ``now_s``)."""
         out: list[int] = []
+        if now_s + 1e-9 < self._next_s:
+            return out  # most ticks: nothing is due
+        earliest = math.inf
         for msg_id, s in self._streams.items():
             if now_s + 1e-9 >= s.next_due_s:
                 out.append(msg_id)
                 # at least one period, even when now is a hair before next_due (tolerance)
                 periods = max(1, math.floor((now_s - s.next_due_s) / s.interval_s + 1e-9) + 1)
                 s.next_due_s += periods * s.interval_s
+            if s.next_due_s < earliest:
+                earliest = s.next_due_s
+        self._next_s = earliest
         return out

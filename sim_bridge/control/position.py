@@ -147,35 +147,46 @@ class PositionController:
                 self._latch_hold(position, velocity, yaw_rad)
             return
         self._holding = False
-        pt = target.position_m
-        vt = target.velocity_mps
-        at = target.accel_mps2
-        for k in range(3):
-            p = float(pt[k])
-            v = float(vt[k])
-            a = float(at[k])
-            a = min(max(a, -self._aff_lim), self._aff_lim) if _finite(a) else math.nan
-            if _finite(p):
-                self._mode[k] = AxisMode.POSITION
-                self._p_sp[k] = p
-                self._v_ff[k] = v if _finite(v) else 0.0
-                self._a_ff[k] = a if _finite(a) else 0.0
-                self._axis_latched[k] = False
-            elif _finite(v):
-                self._mode[k] = AxisMode.VELOCITY
-                self._v_ff[k] = v
-                self._a_ff[k] = a if _finite(a) else 0.0
-                self._axis_latched[k] = False
-            elif _finite(a):
-                self._mode[k] = AxisMode.ACCEL
-                self._a_ff[k] = a
-                self._axis_latched[k] = False
-            elif not self._axis_latched[k]:
-                self._mode[k] = AxisMode.POSITION
-                self._p_sp[k] = position[k]
-                self._v_ff[k] = 0.0
-                self._a_ff[k] = 0.0
-                self._axis_latched[k] = True
+        # every tick (the same target most of the time): plain floats, locals, no calls
+        # beyond isfinite
+        finite = math.isfinite
+        aff = self._aff_lim
+        mode = self._mode
+        p_sp = self._p_sp
+        v_ff = self._v_ff
+        a_ff = self._a_ff
+        latched = self._axis_latched
+        for k, p, v, a in zip(
+            (0, 1, 2),
+            target.position_m.tolist(),
+            target.velocity_mps.tolist(),
+            target.accel_mps2.tolist(),
+            strict=True,
+        ):
+            p = float(p)  # noqa: PLW2901 (an int element would be kept as an int)
+            v = float(v)  # noqa: PLW2901
+            a = min(max(float(a), -aff), aff) if finite(a) else math.nan  # noqa: PLW2901
+            if finite(p):
+                mode[k] = AxisMode.POSITION
+                p_sp[k] = p
+                v_ff[k] = v if finite(v) else 0.0
+                a_ff[k] = a if finite(a) else 0.0
+                latched[k] = False
+            elif finite(v):
+                mode[k] = AxisMode.VELOCITY
+                v_ff[k] = v
+                a_ff[k] = a if finite(a) else 0.0
+                latched[k] = False
+            elif finite(a):
+                mode[k] = AxisMode.ACCEL
+                a_ff[k] = a
+                latched[k] = False
+            elif not latched[k]:
+                mode[k] = AxisMode.POSITION
+                p_sp[k] = position[k]
+                v_ff[k] = 0.0
+                a_ff[k] = 0.0
+                latched[k] = True
         yaw = float(target.yaw_rad)
         rate = float(target.yaw_rate_rps)
         rate = min(max(rate, -self._max_yaw_rate), self._max_yaw_rate) if _finite(rate) else rate
