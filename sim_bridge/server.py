@@ -92,25 +92,29 @@ class _SimUdpLink(UdpLink):
         super()._shutdown()
 
     def pump(self, timeout_s: float) -> int:
-        """Wait up to ``timeout_s`` (blocking) for datagrams; take in all that are waiting."""
+        """Take in one datagram, waiting up to ``timeout_s`` (blocking) for it; 0 if none.
+
+        One per call, as the event loop's reader does; the answer is usually there already
+        (the peer ran while this process was sending), so the socket is tried before
+        ``select``.
+        """
         sock = self._pump_sock
         if sock is None:
             raise LinkClosedError(self.name)
-        if timeout_s > 0.0:
-            ready, _, _ = select.select((sock,), (), (), timeout_s)
-            if not ready:
-                return 0
-        n = 0
-        while True:
+        try:
             try:
                 data, addr = sock.recvfrom(65535)
-            except (BlockingIOError, InterruptedError):
-                return n
-            except OSError as exc:
-                self._on_os_error(exc)
-                return n
-            self._on_datagram(data, addr)
-            n += 1
+            except BlockingIOError:
+                if timeout_s <= 0.0 or not select.select((sock,), (), (), timeout_s)[0]:
+                    return 0
+                data, addr = sock.recvfrom(65535)
+        except (BlockingIOError, InterruptedError):
+            return 0
+        except OSError as exc:
+            self._on_os_error(exc)
+            return 0
+        self._on_datagram(data, addr)
+        return 1
 
     def send_frames_nowait(self, frames: list[bytes], max_write: int = 1400) -> int:
         """:meth:`send_batch_nowait` for frames the session has encoded (and numbered)."""
@@ -240,17 +244,20 @@ async def serve(
             """
             lock_link = links[0]
             deadline = time.monotonic() + timeout_s
-            while True:
-                take_in()
-                if sess.lockstep_answered:
-                    return True
+            take_in()
+            while not sess.lockstep_answered:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
-                if not lock_link.pump(min(remaining, _BLOCK_SLICE_S)):
+                if lock_link.pump(min(remaining, _BLOCK_SLICE_S)):
+                    for msg in lock_link.drain():  # only it has been read since take_in
+                        sess.receive_message(0, msg)
+                else:
                     await asyncio.sleep(0)
                     if stop.is_set():
                         return False
+                    take_in()
+            return True
 
         def flush() -> None:
             per_link: dict[int, list[bytes]] = {}
