@@ -61,7 +61,7 @@ from companion.link.codec import MavlinkCodec, build_message, signing_timestamp_
 from companion.link.engage import Engagement
 from companion.link.vehicle import Part
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
-from companion.obstacles.record import ObstacleRecorder
+from companion.obstacles.record import MISSION_PREFIX, RECORDER_COMPONENT_ID, ObstacleRecorder
 from companion.obstacles.store import ObstacleStore
 from companion.planner.types import ObstacleSet
 from companion.scenario.models import load_scenario
@@ -79,10 +79,6 @@ FEED_SOURCE_MAVLINK = "mavlink"
 _BRAKE_REASONS = frozenset({Reason.STALE_POSITION, Reason.PLANNER_ERROR})
 #: reopening a link that closed by itself: first wait, longest wait (doubling), s
 REOPEN_BACKOFF_S = (0.5, 5.0)
-#: MAV_COMP_ID_LOG: the component the record-only frames (obstacles used) come from
-RECORDER_COMPONENT_ID = 155
-#: the tlog's first record names the scenario flown: STATUSTEXT "FPID mission: <name>"
-MISSION_PREFIX = "FPID mission: "
 #: NAMED_VALUE_FLOAT names of the planner's state of mind, in this order: k_a, k_b, zeta,
 #: the normalised error and its rate, and the error scale e_m
 _DIAGNOSTIC_NAMES = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
@@ -146,7 +142,7 @@ class CompanionService:
             system_id=lk.system_id, component_id=RECORDER_COMPONENT_ID
         )
         self.obstacle_recorder = ObstacleRecorder(config.record.obstacles_hz)
-        self._to_record: tuple[ObstacleSet, int, float] | None = None
+        self._to_record: tuple[ObstacleSet, int] | None = None
         self._clock = clock
         self._wall = wall_clock
         self.notifier = notifier or Notifier()
@@ -399,7 +395,7 @@ class CompanionService:
         self._log_failsafes(d, age, feed_lost)
         if self.tlog is not None and state is not None:
             # written after the setpoint went out (_control): it is not on the hot path
-            self._to_record = (obstacles, d.time_boot_ms, now)
+            self._to_record = (obstacles, d.time_boot_ms)
         # every tick: the planner's setpoint while streaming, PX4's keep-alive brake while
         # HELD (so the pilot can hand the vehicle back by switching to OFFBOARD), else none
         if eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
@@ -451,9 +447,9 @@ class CompanionService:
             msg = build_message("STATUSTEXT", severity=6, text=text[:50])
             self.tlog.write(int(self._wall() * 1e6), self._record_codec.send(msg), link=LINK_SENT)
 
-    def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int, now: float) -> None:
+    def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int) -> None:
         """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""
-        msgs = self.obstacle_recorder.maybe_record(obstacles, time_boot_ms, now)
+        msgs = self.obstacle_recorder.maybe_record(obstacles, time_boot_ms)
         if not msgs or self.tlog is None:
             return
         stamp = int(self._wall() * 1e6)

@@ -32,12 +32,18 @@ from companion.planner.types import ObstacleSet
 
 __all__ = [
     "COUNT_NAME",
+    "MISSION_PREFIX",
+    "RECORDER_COMPONENT_ID",
     "STATUS_PREFIX",
     "ObstacleRecordReader",
     "ObstacleRecorder",
     "RecordedSnapshot",
 ]
 
+#: MAV_COMP_ID_LOG: the component the record-only frames come from
+RECORDER_COMPONENT_ID: Final = 155
+#: the tlog's first record names the scenario flown: STATUSTEXT "FPID mission: <name>"
+MISSION_PREFIX: Final = "FPID mission: "
 COUNT_NAME: Final = "FPID_OBN"
 STATUS_PREFIX: Final = "FPID obstacle "
 _MAV_SEVERITY_DEBUG: Final = 7
@@ -49,8 +55,10 @@ class ObstacleRecorder:
     """Decides when to record the obstacle set and encodes it (pure; no I/O).
 
     A snapshot is recorded when the set differs from the last one recorded (a store hands
-    out the same object while nothing changed) and either ``1 / rate_hz`` seconds have
-    passed since the last record or it holds an id never recorded before (so that a
+    out the same object while nothing changed) and either ``1 / rate_hz`` seconds of the
+    vehicle's time (the plans' ``time_boot_ms``: a SITL faster than real time gets the same
+    record per flight second; time going back, a reboot, counts as elapsed) have passed
+    since the last record or it holds an id never recorded before (so that a
     short-lived obstacle is not missed; ids that come and go, such as a range sensor's
     sectors, are recorded at the rate once known); ``rate_hz`` 0 turns recording off.
     """
@@ -66,12 +74,11 @@ class ObstacleRecorder:
         self._last_t = float("-inf")
         self.snapshots = 0
 
-    def maybe_record(
-        self, obstacles: ObstacleSet, time_boot_ms: int, now_s: float
-    ) -> list[MavMessage]:
+    def maybe_record(self, obstacles: ObstacleSet, time_boot_ms: int) -> list[MavMessage]:
         if self.period_s == float("inf") or obstacles is self._last:
             return []
-        if now_s - self._last_t < self.period_s and (
+        now_s = time_boot_ms / 1000.0
+        if 0.0 <= now_s - self._last_t < self.period_s and (
             obstacles.ids == self._last_ids or all(i in self._index for i in obstacles.ids)
         ):
             return []

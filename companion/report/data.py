@@ -96,7 +96,12 @@ from companion.geo import global_to_ned, ned_to_global
 from companion.io.tlog import LINK_SENT, TlogStats, iter_tlog
 from companion.link.codec import MavlinkCodec
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
-from companion.obstacles.record import COUNT_NAME, ObstacleRecordReader
+from companion.obstacles.record import (
+    COUNT_NAME,
+    MISSION_PREFIX,
+    RECORDER_COMPONENT_ID,
+    ObstacleRecordReader,
+)
 from companion.planner.types import ObstacleSet
 
 __all__ = [
@@ -124,10 +129,6 @@ _FORWARD_JUMP_S: Final = 300.0
 #: The companion's planner state (NAMED_VALUE_FLOAT names, companion/service.py).
 GAIN_NAMES: Final = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
 
-#: The daemon's record-only frames come from this component (companion/service.py) ...
-RECORDER_COMPONENT_ID: Final = 155
-#: ... and the first names the scenario flown (companion/service.py)
-MISSION_PREFIX: Final = "FPID mission: "
 #: kept only from the recorder's component (the obstacle record, the mission)
 _RECORD_TYPES: Final = frozenset({"NAMED_VALUE_INT", "DEBUG_VECT", "STATUSTEXT"})
 

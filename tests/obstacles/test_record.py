@@ -36,7 +36,7 @@ def over_the_wire(msgs: list) -> list:
 def test_snapshot_round_trips_through_the_wire() -> None:
     rec = ObstacleRecorder(5.0)
     s = oset(["tree-1", "bird", "pole 7"])
-    msgs = rec.maybe_record(s, 12_340, 0.0)
+    msgs = rec.maybe_record(s, 12_340)
     kinds = [m.get_type() for m in msgs]
     assert kinds.count("NAMED_VALUE_INT") == 1
     assert kinds.count("STATUSTEXT") == 3  # each id announced once
@@ -60,26 +60,28 @@ def test_snapshot_round_trips_through_the_wire() -> None:
 def test_rate_limit_and_id_changes() -> None:
     rec = ObstacleRecorder(2.0)  # at most every 0.5 s while the ids stay the same
     a = oset(["a", "b"])
-    assert rec.maybe_record(a, 0, 0.0)
-    assert rec.maybe_record(a, 20, 0.02) == []  # the same object: nothing new
+    assert rec.maybe_record(a, 0)
+    assert rec.maybe_record(a, 20) == []  # the same object: nothing new
     moved = oset(["a", "b"], [1.0, 2.0])
-    assert rec.maybe_record(moved, 100, 0.1) == []  # moved, but too soon
-    assert rec.maybe_record(oset(["a", "b"], [1.5, 2.5]), 600, 0.6)  # period passed
+    assert rec.maybe_record(moved, 100) == []  # moved, but too soon
+    assert rec.maybe_record(oset(["a", "b"], [1.5, 2.5]), 600)  # period passed
     grown = oset(["a", "b", "c"])
-    msgs = rec.maybe_record(grown, 620, 0.62)  # a new id: at once
+    msgs = rec.maybe_record(grown, 620)  # a new id: at once
     assert msgs
     # only the new id is announced; the known ones keep their index
     texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
     assert texts == ["FPID obstacle 2: c"]
     # known ids coming and going (a range sensor's sectors) wait for the period
-    assert rec.maybe_record(oset(["a", "c"]), 640, 0.64) == []
-    assert rec.maybe_record(oset(["b"]), 700, 0.70) == []
-    assert rec.maybe_record(oset(["b"]), 1200, 1.2)
-    assert rec.snapshots == 4
+    assert rec.maybe_record(oset(["a", "c"]), 640) == []
+    assert rec.maybe_record(oset(["b"]), 700) == []
+    assert rec.maybe_record(oset(["b"]), 1200)
+    # the vehicle's clock went back (a reboot): that counts as time passed
+    assert rec.maybe_record(oset(["b"], [7.0]), 300)
+    assert rec.snapshots == 5
 
 
 def test_zero_rate_records_nothing_and_bad_rates_are_refused() -> None:
-    assert ObstacleRecorder(0.0).maybe_record(oset(["a"]), 0, 0.0) == []
+    assert ObstacleRecorder(0.0).maybe_record(oset(["a"]), 0) == []
     for bad in (-1.0, float("nan")):
         with pytest.raises(ValueError, match="rate"):
             ObstacleRecorder(bad)
@@ -87,15 +89,15 @@ def test_zero_rate_records_nothing_and_bad_rates_are_refused() -> None:
 
 def test_empty_set_is_a_snapshot_of_nothing() -> None:
     rec = ObstacleRecorder(5.0)
-    snaps = ObstacleRecordReader().feed_all(over_the_wire(rec.maybe_record(oset([]), 5, 0.0)))
+    snaps = ObstacleRecordReader().feed_all(over_the_wire(rec.maybe_record(oset([]), 5)))
     assert len(snaps) == 1
     assert snaps[0].obstacles.count == 0
 
 
 def test_incomplete_snapshots_are_counted_not_guessed() -> None:
     rec = ObstacleRecorder(5.0)
-    first = over_the_wire(rec.maybe_record(oset(["a", "b"]), 0, 0.0))
-    second = over_the_wire(rec.maybe_record(oset(["a", "b"], [9.0, 8.0]), 1000, 1.0))
+    first = over_the_wire(rec.maybe_record(oset(["a", "b"]), 0))
+    second = over_the_wire(rec.maybe_record(oset(["a", "b"], [9.0, 8.0]), 1000))
     reader = ObstacleRecordReader()
     # the first snapshot loses its last vector (a lost frame), the second is whole
     snaps = reader.feed_all([*first[:-1], *second])
@@ -110,7 +112,7 @@ def test_incomplete_snapshots_are_counted_not_guessed() -> None:
 
 def test_other_traffic_in_between_is_ignored() -> None:
     rec = ObstacleRecorder(5.0)
-    msgs = over_the_wire(rec.maybe_record(oset(["a"]), 40, 0.0))
+    msgs = over_the_wire(rec.maybe_record(oset(["a"]), 40))
     noise = over_the_wire(
         [
             build_message("NAMED_VALUE_FLOAT", time_boot_ms=40, name="FPID_KA", value=1.0),
