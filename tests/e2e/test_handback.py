@@ -13,6 +13,8 @@ from __future__ import annotations
 import asyncio
 import time
 
+import pytest
+
 from companion.io.udp import UdpLink
 from companion.link.codec import MavlinkCodec, build_message
 from tests.e2e.harness import (
@@ -41,6 +43,7 @@ def set_mode(main: int, sub: int = 0):
     )  # fmt: skip
 
 
+@pytest.mark.slow  # ~12 s; the default e2e set stays near 60 s
 async def test_pilot_hold_then_offboard_again_hands_the_vehicle_back(tmp_path):
     port, gcs_port = free_udp_port(), free_udp_port()
     tlog = tmp_path / "flight.tlog"

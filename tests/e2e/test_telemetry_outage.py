@@ -78,6 +78,7 @@ async def test_telemetry_outage_brakes_holds_and_resumes(tmp_path):
                 relay.drop_downlink = False
                 t_back = time.time()
                 await asyncio.sleep(3.0)
+                t_end = time.time()  # after this the telemetry stops for good
                 stop_process(sim)
             code = stop_process(comp)
     assert code == 0, (tmp_path / "companion.log").read_text()[-3000:]
@@ -113,12 +114,12 @@ async def test_telemetry_outage_brakes_holds_and_resumes(tmp_path):
     assert drift < 0.5
 
     # telemetry back: the planner's setpoints again, along the path (+x), and progress
-    after = [s for s in sps if s.wall_s >= t_back + 0.5]
+    after = [s for s in sps if t_back + 0.5 <= s.wall_s < t_end]
     assert after
-    assert all(not is_brake(s.msg) for s in after)
+    assert not [s.wall_s - t_back for s in after if is_brake(s.msg)]
     assert max(s.msg.vx for s in after) > 1.5
     x_hold = hold[-1].x
-    later = [p.msg for p in log.positions if p.wall_s >= t_back]
+    later = [p.msg for p in log.positions if t_back <= p.wall_s < t_end]
     assert later[-1].x > x_hold + 3.0
     assert max(hspeed(m) for m in later) > 1.5
     # still engaged: OFFBOARD to the end (no takeover, no offboard-loss failsafe)
