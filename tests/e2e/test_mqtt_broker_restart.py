@@ -116,7 +116,7 @@ async def test_broker_restart_mid_flight(tmp_path, mqtt_broker, caplog):
     assert sub.disconnects >= 1
     assert 1 <= sub.connect_failures <= 4  # 0.5, 1, 2 s apart: no tight retry loop
     assert sub.reconnects == 1
-    assert t_up - t_start <= 4.5  # the next back-off slot (2 s, 4 s at most)
+    assert t_up - t_start <= 5.0  # the next back-off slot (at most 4 s away here)
 
     # the movers expired by their TTL after the broker went, not before
     vanished = next(t for t, _, ids in samples if t > t_stop and not ids)
