@@ -13,6 +13,12 @@ the long-run rate is exact whatever the tick, and a late tick sends once (no bur
 :class:`~sim_bridge.autopilot.telemetry.Schedule` does for telemetry. Time never goes back.
 No socket, no clock, no logging: the edges send, publish and log.
 
+Each kind goes out from its own MAVLink component, as a real sensor's would, on the
+autopilot's system id: OBSTACLE_DISTANCE and OBSTACLE_DISTANCE_3D from
+MAV_COMP_ID_OBSTACLE_AVOIDANCE (196), ADSB_VEHICLE from MAV_COMP_ID_ADSB (156); each
+``component_id`` is configurable. (The session frames them; see :meth:`BroadcastConfig.
+components`.)
+
 The kinds:
 
 ``OBSTACLE_DISTANCE`` (a 360-degree horizontal range sensor on the vehicle)
@@ -164,6 +170,12 @@ class SectorScanConfig(StrictModel):
     """OBSTACLE_DISTANCE: a horizontal 360-degree range sensor, 72 sectors of 5 degrees."""
 
     enabled: bool = True
+    component_id: int = Field(
+        mav.MAV_COMP_ID_OBSTACLE_AVOIDANCE,
+        ge=1,
+        le=255,
+        description="MAVLink component it is sent from (the range sensor's, as a real one is)",
+    )
     rate_hz: float = Field(10.0, gt=0, le=1000, description="Hz, simulated time")
     frame: Literal["body_frd", "local_ned"] = Field(
         "body_frd", description="element 0 faces the nose (body_frd) or north (local_ned)"
@@ -188,6 +200,12 @@ class Obstacle3dConfig(StrictModel):
     """OBSTACLE_DISTANCE_3D: one message per obstacle."""
 
     enabled: bool = True
+    component_id: int = Field(
+        mav.MAV_COMP_ID_OBSTACLE_AVOIDANCE,
+        ge=1,
+        le=255,
+        description="MAVLink component it is sent from (the obstacle sensor's, as a real one is)",
+    )
     rate_hz: float = Field(10.0, gt=0, le=1000, description="Hz, simulated time")
     frame: Literal["local_ned", "body_frd"] = Field(
         "local_ned", description="local position of the point, or vehicle-to-point in FRD"
@@ -213,6 +231,12 @@ class AdsbConfig(StrictModel):
     """ADSB_VEHICLE for moving obstacles that carry a transponder."""
 
     enabled: bool = True
+    component_id: int = Field(
+        mav.MAV_COMP_ID_ADSB,
+        ge=1,
+        le=255,
+        description="MAVLink component it is sent from (the ADS-B receiver's, as a real one is)",
+    )
     rate_hz: float = Field(2.0, gt=0, le=100, description="Hz, simulated time")
     emitter_type: EmitterType = "uav"
     simulated: bool = Field(True, description="set ADSB_FLAGS_SIMULATED")
@@ -235,6 +259,14 @@ class BroadcastConfig(StrictModel):
     obstacle_distance_3d: Obstacle3dConfig = Obstacle3dConfig()
     adsb: AdsbConfig = AdsbConfig()
     mqtt: MqttFeedConfig = MqttFeedConfig()
+
+    def components(self) -> dict[int, int]:
+        """MAVLink message id -> the component id it is sent from."""
+        return {
+            mav.MAVLINK_MSG_ID_OBSTACLE_DISTANCE: self.obstacle_distance.component_id,
+            mav.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D: self.obstacle_distance_3d.component_id,
+            mav.MAVLINK_MSG_ID_ADSB_VEHICLE: self.adsb.component_id,
+        }
 
 
 # -- results --------------------------------------------------------------------------------

@@ -11,7 +11,9 @@ simulated time; ``outgoing()`` encodes what the autopilot queued into ``(link, f
 pairs (unsigned links by :class:`~sim_bridge.wire.FrameEncoder`, pymavlink's bytes at a
 fraction of the cost, each message packed once however many links it goes to; signed
 links by their codec, which owns the signing state). Frames for a link come from
-``outgoing()`` only: it numbers them.
+``outgoing()`` only: it numbers them. The world's broadcasts go out from their sensors'
+components (:meth:`~sim_bridge.broadcast.BroadcastConfig.components`), each with its own
+sequence (and, on a signed link, its own signing codec), on the autopilot's system id.
 
 The asyncio server (:mod:`sim_bridge.server`) only moves those bytes between
 sockets and paces time, so a whole session runs in a unit test with no sockets at all.
@@ -108,7 +110,10 @@ class _Lockstep:
 class _Links:
     codecs: dict[int, MavlinkCodec] = field(default_factory=dict)
     counters: dict[int, LinkCounters] = field(default_factory=dict)
-    encoders: dict[int, FrameEncoder] = field(default_factory=dict)  # the unsigned links
+    # senders other than the autopilot's codec, by (link, component): frame encoders on
+    # unsigned links, signing codecs (the world's sensors) on signed ones
+    encoders: dict[tuple[int, int], FrameEncoder] = field(default_factory=dict)
+    signers: dict[tuple[int, int], MavlinkCodec] = field(default_factory=dict)
 
 
 class SitlSession:
@@ -151,21 +156,15 @@ class SitlSession:
             _personality(config.personality),
             world_step=self._note_world_time if lazy else self._world.advance_to,
         )
-        key = bytes.fromhex(config.signing_key_hex) if config.signing_key_hex else None
+        self._key = bytes.fromhex(config.signing_key_hex) if config.signing_key_hex else None
         self._links = _Links()
+        #: message id -> the component it is sent from, when not the autopilot's
+        self._components = config.broadcast.components()
         for i in range(n_links):
-            self._links.codecs[i] = MavlinkCodec(
-                system_id=config.sitl.system_id,
-                component_id=config.sitl.component_id,
-                signing_key=key,
-                signing_link_id=i,
-                timestamp_source=(self._signing_time if key is not None else None),
-            )
+            codec = self._links.codecs[i] = self._sender_codec(i, config.sitl.component_id)
             self._links.counters[i] = LinkCounters()
-            if key is None:
-                self._links.encoders[i] = FrameEncoder(
-                    system_id=config.sitl.system_id, component_id=config.sitl.component_id
-                )
+            if self._key is not None:  # the autopilot signs with its link's own codec
+                self._links.signers[i, config.sitl.component_id] = codec
             self.autopilot.link(i)  # every configured link streams telemetry from boot
         self._lock = _Lockstep(link=lockstep_link)
 
@@ -253,13 +252,23 @@ class SitlSession:
         """:meth:`outgoing_messages` encoded for each link: (link, frame)."""
         links = self._links
         encoders = links.encoders
+        components = self._components
+        own = self.config.sitl.component_id
         payloads: dict[int, bytes | None] = {}  # id(message) -> payload, packed once
         out: list[tuple[int, bytes]] = []
         for lk, m in self.outgoing_messages():
-            enc = encoders.get(lk)
+            sender = (lk, components.get(type(m).id, own))
+            enc = encoders.get(sender)
             if enc is None:
-                out.append((lk, links.codecs[lk].send(m)))
-                continue
+                if self._key is not None:  # signed: the codec of that component
+                    signer = links.signers.get(sender)
+                    if signer is None:
+                        signer = links.signers[sender] = self._sender_codec(*sender)
+                    out.append((lk, signer.send(m)))
+                    continue
+                enc = encoders[sender] = FrameEncoder(
+                    system_id=self.config.sitl.system_id, component_id=sender[1]
+                )
             key = id(m)
             if key in payloads:
                 payload = payloads[key]
@@ -291,6 +300,16 @@ class SitlSession:
         """The last position sent on the lockstep link has been answered (or none was sent)."""
         lock = self._lock
         return lock.sent_ms < 0 or lock.answered_ms >= lock.sent_ms
+
+    def _sender_codec(self, link: int, component_id: int) -> MavlinkCodec:
+        key = self._key
+        return MavlinkCodec(
+            system_id=self.config.sitl.system_id,
+            component_id=component_id,
+            signing_key=key,
+            signing_link_id=link,
+            timestamp_source=(self._signing_time if key is not None else None),
+        )
 
     def _signing_time(self) -> int:
         if self._signing_clock is not None:

@@ -105,10 +105,10 @@ def test_crossing_without_config_uses_the_obstacle_record(
     assert source.startswith("recorded by the companion")
     assert {t.source for t in tracks} == {"record"}
     by_id = {t.id: t for t in tracks}
-    assert {"mast", "DRONEC", "mav3d:1.1:2"} <= set(by_id)
+    assert {"mast", "DRONEC", "mav3d:1.196:2"} <= set(by_id)
     assert (by_id["mast"].radius_m, by_id["mast"].half_height_m) == pytest.approx((0.8, 15.0))
     assert by_id["DRONEC"].radius_m == pytest.approx(1.0)  # the daemon's adsb_radius_m
-    assert by_id["mav3d:1.1:2"].radius_m == pytest.approx(0.5)  # mavlink_point_radius_m
+    assert by_id["mav3d:1.196:2"].radius_m == pytest.approx(0.5)  # mavlink_point_radius_m
     metrics = json.loads((crossing_flight / "metrics.json").read_text())
     control = result.data and summarize(data, result.config, tracks)[1]
     assert control.name == "companion in control"
