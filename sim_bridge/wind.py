@@ -160,6 +160,8 @@ class MeanVariationWind:
         self._v = [self._std[k] * n0[k] for k in range(3)]
         self._t: float | None = None
         self._noise: list[list[float]] = []
+        self._ab_dt = math.nan  # the last step and its decay factors (the step rarely changes)
+        self._a = self._b = 0.0
 
     def _normal3(self) -> list[float]:
         # standard normals drawn in blocks: the same stream as one draw at a time
@@ -174,11 +176,14 @@ class MeanVariationWind:
         if dt < 0.0:
             raise ValueError(f"wind sampled backwards in time ({t_s} < {self._t})")
         if dt > 0.0:
-            a = math.exp(-dt / self._tau)
-            b = math.sqrt(1.0 - a * a)
-            n = self._normal3()
-            v, sd = self._v, self._std
-            self._v = [a * v[k] + sd[k] * b * n[k] for k in range(3)]
+            if dt != self._ab_dt:
+                self._ab_dt = dt
+                self._a = math.exp(-dt / self._tau)
+                self._b = math.sqrt(1.0 - self._a * self._a)
+            a, b = self._a, self._b
+            n0, n1, n2 = self._normal3()
+            (v0, v1, v2), (s0, s1, s2) = self._v, self._std
+            self._v = [a * v0 + s0 * b * n0, a * v1 + s1 * b * n1, a * v2 + s2 * b * n2]
             self._t = t_s
         m = self._mean
         v = self._v

@@ -508,7 +508,7 @@ class Autopilot:
         )
 
     def euler(self) -> tuple[float, float, float]:
-        w, x, y, z = (float(c) for c in self.state.quaternion_wxyz.tolist())
+        w, x, y, z = self.state.quaternion_wxyz.tolist()
         roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
         pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
         yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
@@ -569,7 +569,7 @@ class Autopilot:
         return mav.MAVLink_attitude_message(self.time_boot_ms, r, p, y, 0.0, 0.0, 0.0)
 
     def _attitude_quaternion(self) -> Any:
-        w, x, y, z = (float(c) for c in self.state.quaternion_wxyz.tolist())
+        w, x, y, z = self.state.quaternion_wxyz.tolist()  # floats: the state is float64
         return mav.MAVLink_attitude_quaternion_message(
             self.time_boot_ms, w, x, y, z, 0.0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0]
         )

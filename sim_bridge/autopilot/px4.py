@@ -311,20 +311,26 @@ class Px4Personality(Personality):
         if mask & FORCE_SET and (mask & ACC_IGNORE) != ACC_IGNORE:
             self._reject("SET_POSITION_TARGET_LOCAL_NED force not supported")
             return
+        nan = math.nan
         pos = [
-            math.nan if mask & (1 << i) else float(v) for i, v in enumerate((msg.x, msg.y, msg.z))
+            nan if mask & 1 else float(msg.x),
+            nan if mask & 2 else float(msg.y),
+            nan if mask & 4 else float(msg.z),
         ]
         vel = [
-            math.nan if mask & (1 << (3 + i)) else float(v)
-            for i, v in enumerate((msg.vx, msg.vy, msg.vz))
+            nan if mask & 8 else float(msg.vx),
+            nan if mask & 16 else float(msg.vy),
+            nan if mask & 32 else float(msg.vz),
         ]
         acc = [
-            math.nan if mask & (1 << (6 + i)) else float(v)
-            for i, v in enumerate((msg.afx, msg.afy, msg.afz))
+            nan if mask & 64 else float(msg.afx),
+            nan if mask & 128 else float(msg.afy),
+            nan if mask & 256 else float(msg.afz),
         ]
-        yaw = math.nan if mask & YAW_IGNORE else float(msg.yaw)
-        yaw_rate = math.nan if mask & YAW_RATE_IGNORE else float(msg.yaw_rate)
-        used = [v for v in (*pos, *vel, *acc) if not math.isnan(v)]
+        yaw = nan if mask & YAW_IGNORE else float(msg.yaw)
+        yaw_rate = nan if mask & YAW_RATE_IGNORE else float(msg.yaw_rate)
+        isnan = math.isnan
+        used = [v for v in (*pos, *vel, *acc) if not isnan(v)]
         if any(math.isinf(v) for v in used) or math.isinf(yaw) or math.isinf(yaw_rate):
             self._reject("SET_POSITION_TARGET_LOCAL_NED non-finite value")
             return

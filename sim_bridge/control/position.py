@@ -239,42 +239,62 @@ class PositionController:
         ``integrate=False`` holds the velocity integrators (on the ground).
         """
         dt = self._dt
-        mode = self._mode
+        m0, m1, m2 = self._mode
         if self._v_prev is None:
             self._v_prev = velocity
         vprev = self._v_prev
         self._v_prev = velocity
-        # 1. velocity setpoint
-        vsp = [0.0, 0.0, 0.0]
-        for k in range(3):
-            if mode[k] == AxisMode.POSITION:
-                err = min(max(self._p_sp[k] - position[k], -_MAX_ERR_M), _MAX_ERR_M)
-                vsp[k] = self._kp_pos[k] * err + self._v_ff[k]
-            elif mode[k] == AxisMode.VELOCITY:
-                vsp[k] = self._v_ff[k]
-        vx_ctl = mode[0] != AxisMode.ACCEL
-        vy_ctl = mode[1] != AxisMode.ACCEL
+        px, py, pz = position
+        vx, vy, vz = velocity
+        p_sp, v_ff, a_ff = self._p_sp, self._v_ff, self._a_ff
+        kp_pos = self._kp_pos
+        pos_mode, vel_mode, acc_mode = AxisMode.POSITION, AxisMode.VELOCITY, AxisMode.ACCEL
+        # 1. velocity setpoint (the three axes written out: this runs every outer period)
+        s0 = s1 = s2 = 0.0
+        if m0 == pos_mode:
+            s0 = kp_pos[0] * min(max(p_sp[0] - px, -_MAX_ERR_M), _MAX_ERR_M) + v_ff[0]
+        elif m0 == vel_mode:
+            s0 = v_ff[0]
+        if m1 == pos_mode:
+            s1 = kp_pos[1] * min(max(p_sp[1] - py, -_MAX_ERR_M), _MAX_ERR_M) + v_ff[1]
+        elif m1 == vel_mode:
+            s1 = v_ff[1]
+        if m2 == pos_mode:
+            s2 = kp_pos[2] * min(max(p_sp[2] - pz, -_MAX_ERR_M), _MAX_ERR_M) + v_ff[2]
+        elif m2 == vel_mode:
+            s2 = v_ff[2]
         vmax = self._vmax_xy
-        if vx_ctl and vy_ctl:
-            n = math.hypot(vsp[0], vsp[1])
+        if acc_mode not in (m0, m1):
+            n = math.hypot(s0, s1)
             if n > vmax:
-                vsp[0] *= vmax / n
-                vsp[1] *= vmax / n
+                s0 *= vmax / n
+                s1 *= vmax / n
         else:
-            vsp[0] = min(max(vsp[0], -vmax), vmax)
-            vsp[1] = min(max(vsp[1], -vmax), vmax)
-        vsp[2] = min(max(vsp[2], -self._vmax_up), self._vmax_down)
+            s0 = min(max(s0, -vmax), vmax)
+            s1 = min(max(s1, -vmax), vmax)
+        s2 = min(max(s2, -self._vmax_up), self._vmax_down)
+        vsp = (s0, s1, s2)
         # 2. velocity PID + feed-forward -> acceleration setpoint
-        acc = [0.0, 0.0, 0.0]
-        err_v = [0.0, 0.0, 0.0]
-        for k in range(3):
-            if mode[k] == AxisMode.ACCEL:
-                acc[k] = self._a_ff[k]
-            else:
-                e = vsp[k] - velocity[k]
-                err_v[k] = e
-                a_meas = (velocity[k] - vprev[k]) / dt
-                acc[k] = self._kp_vel[k] * e + self._i[k] - self._kd_vel[k] * a_meas + self._a_ff[k]
+        kp_vel, ki, kd = self._kp_vel, self._i, self._kd_vel
+        e0 = e1 = e2 = 0.0
+        if m0 == acc_mode:
+            c0 = a_ff[0]
+        else:
+            e0 = s0 - vx
+            c0 = kp_vel[0] * e0 + ki[0] - kd[0] * ((vx - vprev[0]) / dt) + a_ff[0]
+        if m1 == acc_mode:
+            c1 = a_ff[1]
+        else:
+            e1 = s1 - vy
+            c1 = kp_vel[1] * e1 + ki[1] - kd[1] * ((vy - vprev[1]) / dt) + a_ff[1]
+        if m2 == acc_mode:
+            c2 = a_ff[2]
+        else:
+            e2 = s2 - vz
+            c2 = kp_vel[2] * e2 + ki[2] - kd[2] * ((vz - vprev[2]) / dt) + a_ff[2]
+        acc = (c0, c1, c2)
+        err_v = (e0, e1, e2)
+        mode = (m0, m1, m2)
         # 3. thrust vector with tilt and thrust limits (vertical first)
         m = self._m
         fx = m * acc[0]

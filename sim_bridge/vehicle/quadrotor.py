@@ -139,15 +139,19 @@ class QuadrotorPlant:
     def _make_state(self) -> PlantState:
         px, py, pz, vx, vy, vz, qw, qx, qy, qz, _, _, _ = self.dynamics.x
         r33 = 1.0 - 2.0 * (qx * qx + qy * qy)
+        ax, ay, az = self._accel
+        wx, wy, wz = self._wind
+        # one array per state (built every step), the fields are views of its parts
+        a = np.array((px, py, pz, vx, vy, vz, ax, ay, az, qw, qx, qy, qz, wx, wy, wz))
         return PlantState(
             t_s=self._t,
-            position_ned_m=np.array((px, py, pz)),
-            velocity_ned_mps=np.array((vx, vy, vz)),
-            accel_ned_mps2=np.array(self._accel),
-            quaternion_wxyz=np.array((qw, qx, qy, qz)),
+            position_ned_m=a[0:3],
+            velocity_ned_mps=a[3:6],
+            accel_ned_mps2=a[6:9],
+            quaternion_wxyz=a[9:13],
             tilt_rad=math.acos(min(1.0, max(-1.0, r33))),
             landed=self.dynamics.landed,
-            wind_ned_mps=np.array(self._wind),
+            wind_ned_mps=a[13:16],
         )
 
     def _trim(self, wx: float, wy: float, wz: float) -> None:
@@ -195,7 +199,8 @@ class QuadrotorPlant:
         ctrl = self.controller
         x = dyn.x
         w = wind.sample(self._t, self._state.position_ned_m)
-        wx, wy, wz = float(w[0]), float(w[1]), float(w[2])
+        wx, wy, wz = w.tolist()
+        wx, wy, wz = float(wx), float(wy), float(wz)
         if not (math.isfinite(wx) and math.isfinite(wy) and math.isfinite(wz)):
             raise ValueError(f"wind model returned a non-finite wind {w!r}")
         self._wind = (wx, wy, wz)
