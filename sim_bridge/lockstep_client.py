@@ -26,13 +26,15 @@ import struct
 from dataclasses import dataclass, field
 from typing import Any, Final
 
-from companion.link.codec import MavlinkCodec, dialect, frame_length
+from companion.link.codec import MavlinkCodec, dialect
+from sim_bridge.wire import crc16
 
 __all__ = ["LockstepClient", "LockstepResult"]
 
 MSG_HEARTBEAT = 0
 MSG_LOCAL_POSITION_NED = 32
 MSG_SET_POSITION_TARGET_LOCAL_NED = 84
+FRAME_LOCAL_NED = 1
 VELOCITY_ONLY_MASK = 0b0000_1101_1100_0111  # ignore position, acceleration, yaw, yaw rate
 _POS_CLS: Final[Any] = dialect.MAVLink_local_position_ned_message
 _POS_CRC_EXTRA: Final = bytes((_POS_CLS.crc_extra,))
@@ -42,14 +44,11 @@ _SP_FORMAT: Final[struct.Struct] = struct.Struct(_SP_CLS.unpacker.format)
 _SP_CRC_EXTRA: Final = bytes((_SP_CLS.crc_extra,))
 _U32: Final = struct.Struct("<I")
 _U16: Final = struct.Struct("<H")
-_x25crc: Final[Any] = dialect.x25crc
 
 
 def _crc_ok(frame: bytes, end: int, crc_extra: bytes) -> bool:
     """CRC of an unsigned-or-signed MAVLink 2 frame (header after the magic + payload)."""
-    crc = _x25crc(frame[1:end])
-    crc.accumulate(crc_extra)
-    return int(crc.crc) == frame[end] | frame[end + 1] << 8
+    return crc16(frame[1:end] + crc_extra) == frame[end] | frame[end + 1] << 8
 
 
 @dataclass(slots=True)
@@ -82,6 +81,16 @@ class LockstepClient:
         self._seq = 0
         self._rate = rate_hz
         self._vel = velocity_ned_mps
+        vx, vy, vz = velocity_ned_mps
+        full = _SP_FORMAT.pack(
+            0, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0, VELOCITY_ONLY_MASK, 0, 0,
+            FRAME_LOCAL_NED,
+        )  # fmt: skip
+        self._middle = full[4:-3]  # x .. type_mask
+        # the header after the magic: length, flags, then seq, then ids and message id
+        self._head_ids = bytes((len(full), 0, 0))
+        ids = (self._codec.system_id, self._codec.component_id)
+        self._head_tail = bytes((*ids, MSG_SET_POSITION_TARGET_LOCAL_NED, 0, 0))
         self._record = record
         self._raw: list[bytes] = []
 
@@ -110,24 +119,23 @@ class LockstepClient:
         return out
 
     def _answer(self, stamp: int, target_system: int, target_component: int) -> bytes:
-        """The velocity setpoint stamped ``stamp``, framed as the codec frames it."""
-        vx, vy, vz = self._vel
-        payload = _SP_FORMAT.pack(
-            stamp, 0.0, 0.0, 0.0, vx, vy, vz, 0.0, 0.0, 0.0, 0.0, 0.0,
-            VELOCITY_ONLY_MASK, target_system, target_component, 1,
-        )  # fmt: skip
-        n = len(payload)
-        while n > 1 and payload[n - 1] == 0:  # MAVLink 2 trailing-zero truncation
-            n -= 1
-        codec = self._codec
+        """The velocity setpoint stamped ``stamp``, framed as the codec frames it.
+
+        Only the stamp, the target ids and the sequence change from one answer to the next:
+        the rest of the payload is packed once (its last byte, the frame, is 1, so MAVLink 2's
+        trailing-zero truncation never shortens it).
+        """
         seq = self._seq
         self._seq = (seq + 1) & 0xFF
-        frame = bytearray((0xFD, n, 0, 0, seq, codec.system_id, codec.component_id, 84, 0, 0))
-        frame += payload[:n]
-        crc = _x25crc(frame[1:])
-        crc.accumulate(_SP_CRC_EXTRA)
-        frame += _U16.pack(crc.crc)
-        return bytes(frame)
+        body = (
+            self._head_ids
+            + bytes((seq,))
+            + self._head_tail
+            + _U32.pack(stamp)
+            + self._middle
+            + bytes((target_system, target_component, FRAME_LOCAL_NED))
+        )
+        return b"\xfd" + body + _U16.pack(crc16(body + _SP_CRC_EXTRA))
 
     def run(self, until_time_boot_ms: int) -> LockstepResult:
         """Serve until a position at or past ``until_time_boot_ms``, or the server is gone."""
@@ -144,13 +152,17 @@ class LockstepClient:
             if record:
                 self._raw.append(data)
             i, n = 0, len(data)
-            while i < n:
-                length = frame_length(data[i : i + 3])
-                if length is None or i + length > n:
-                    break
-                if data[i] != 0xFD:  # MAVLink 1: never a position from sim-bridge
-                    i += length
+            while i + 10 <= n:
+                magic = data[i]
+                if magic == 0xFD:  # MAVLink 2: header 10, CRC 2, signature 13 if flagged
+                    length = data[i + 1] + (25 if data[i + 2] & 1 else 12)
+                elif magic == 0xFE:  # MAVLink 1: never a position from sim-bridge
+                    i += data[i + 1] + 8
                     continue
+                else:
+                    break
+                if i + length > n:
+                    break
                 mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
                 if mid == MSG_LOCAL_POSITION_NED:
                     plen = data[i + 1]

@@ -31,7 +31,7 @@ from typing import Any, Final
 
 from companion.link.codec import dialect
 
-__all__ = ["FrameEncoder"]
+__all__ = ["FrameEncoder", "crc16"]
 
 _HEADER: Final = struct.Struct("<BBBBBBBHB")
 _CRC: Final = struct.Struct("<H")
@@ -41,10 +41,14 @@ _mcrf4xx: Final[Any] = getattr(dialect, "mcrf4xx", None)  # fastcrc's, when inst
 Payload = Callable[[Any], bytes]
 
 
-def _crc(data: bytes) -> int:
+def crc16(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's ``x25crc``; fastcrc's when present)."""
     if _mcrf4xx is not None:
         return int(_mcrf4xx(data, 0xFFFF))
     return int(_x25crc(data).crc)
+
+
+_crc = crc16
 
 
 _CRC_EXTRA: dict[type, bytes] = {}
