@@ -17,9 +17,15 @@ Receiving runs in two stages:
    length (v1: ``len + 8``; v2: ``len + 12``, plus 13 when the "signed" incompat flag is
    set). When the whole frame is there it is cut out and decoded; otherwise the partial frame
    waits for more bytes (a stream) or is counted as truncated (the end of a datagram). A
-   frame that fails its checks is dropped *whole* and scanning resumes after it, exactly as
-   the MAVLink C library and pymavlink do, so every count here is comparable with theirs.
-   The buffer never holds more than one partial frame (at most 280 bytes).
+   frame that fails its checks (CRC, unknown id, flags; a datagram's frame cut short) is
+   counted once, as the MAVLink C library and pymavlink count it, but unlike them scanning
+   resumes one byte after its start byte, not after its claimed end: a stray start byte in
+   line noise would otherwise swallow up to 280 bytes of the real frames behind it. Start
+   bytes found inside a dropped frame's span are tried quietly: a frame that decodes there
+   is delivered, one that does not is not counted again (nor are the span's bytes counted
+   as garbage), so a single corrupted frame still counts as exactly one drop. A frame that
+   passed its CRC but was refused for its signature is skipped whole. The buffer never
+   holds more than one partial frame (at most 280 bytes).
 2. *Decoding* (pymavlink's generated ``MAVLink.decode``): CRC with the message's CRC-extra,
    payload unpacking (MAVLink 2 zero-truncation included) and signature checking with
    pymavlink's own signing state (``MAVLink.signing``: secret key, link id, timestamp,
@@ -167,6 +173,10 @@ class DropReason(StrEnum):
     TRUNCATED = "truncated"
 
 
+#: drops of frames whose framing was proven by their CRC: skipped whole, not resynced into
+_SKIP_WHOLE: Final = frozenset({DropReason.BAD_SIGNATURE, DropReason.UNSIGNED_REJECTED})
+
+
 class RemoteProtocolError(LinkError):
     """The peer sent something invalid. Never raised by the codec: kept as ``last_error``."""
 
@@ -304,6 +314,29 @@ def _check_u8(name: str, value: object, lowest: int) -> int:
     return value
 
 
+def _first_good_frame(buf: bytearray, start: int, n: int) -> int | None:
+    """The first position in ``buf[start:n]`` where a complete frame of a known message
+    with a good CRC begins (checked here, without decoding: no side effects), or None."""
+    search = _MAGIC_RE.search
+    k = start
+    while (found := search(buf, k, n)) is not None:
+        k = found.start()
+        if n - k >= 3:  # start byte, length, flags or sequence
+            v2 = buf[k] == MAGIC_V2
+            hdr = 10 if v2 else 6
+            end = k + hdr + buf[k + 1]
+            if end + 2 <= n:
+                msg_id = buf[k + 7] | buf[k + 8] << 8 | buf[k + 9] << 16 if v2 else buf[k + 5]
+                cls = mavlink2.mavlink_map.get(msg_id)
+                if cls is not None:
+                    crc = mavlink2.x25crc(bytes(buf[k + 1 : end]))
+                    crc.accumulate(bytes((cls.crc_extra,)))
+                    if crc.crc == buf[end] | buf[end + 1] << 8:
+                        return k
+        k += 1
+    return None
+
+
 class MavlinkCodec:
     """One end of a MAVLink link, sans-IO: bytes in, messages out; messages in, bytes out.
 
@@ -362,6 +395,8 @@ class MavlinkCodec:
             signing.sign_outgoing = True
             signing.allow_unsigned_callback = self._allow_unsigned
         self._buf = bytearray()
+        self._shadow = 0  # self._buf[:_shadow] is inside a frame already counted as dropped
+        self._final = False  # parsing a datagram's bytes: nothing more will follow them
         self._last_seq: dict[int, int] = {}
         self._policy_frame: bytearray | None = None
         self._policy_error: Exception | None = None
@@ -382,6 +417,7 @@ class MavlinkCodec:
     def reset(self) -> None:
         """Forget any partial frame (e.g. after reopening a serial port). Counters stay."""
         self._buf.clear()
+        self._shadow = 0
 
     # -- receiving ------------------------------------------------------------------------
 
@@ -401,7 +437,11 @@ class MavlinkCodec:
         """Feed one datagram: whole frames; a partial frame at its end counts as truncated."""
         if self._buf:
             self._drop_partial()
-        out = self.receive_data(data)
+        self._final = True  # no more bytes will come: a frame cut short is resynced past
+        try:
+            out = self.receive_data(data)
+        finally:
+            self._final = False
         if self._buf:
             self._drop_partial()
         return out
@@ -424,50 +464,83 @@ class MavlinkCodec:
         return msgs[0] if msgs else None
 
     def _drop_partial(self) -> None:
-        self._count_drop(DropReason.TRUNCATED, f"{len(self._buf)} bytes", bytes(self._buf))
+        if self._shadow < len(self._buf):
+            self._count_drop(DropReason.TRUNCATED, f"{len(self._buf)} bytes", bytes(self._buf))
         self._buf.clear()
+        self._shadow = 0
 
     def _parse(self, out: list[MavMessage]) -> None:
         buf = self._buf
         n = len(buf)
         i = 0
+        shadow = self._shadow  # buf[:shadow] lies inside a frame already counted as dropped
         search = _MAGIC_RE.search
         while i < n:
             magic = buf[i]
             if magic != MAGIC_V2 and magic != MAGIC_V1:  # noqa: PLR1714 (hot path)
                 found = search(buf, i)
                 j = n if found is None else found.start()
-                self.stats.garbage_bytes += j - i
-                self.last_error = RemoteProtocolError(
-                    DropReason.GARBAGE,
-                    f"{j - i} bytes before a start byte",
-                    bytes(buf[i : min(j, i + 64)]),
-                )
+                skipped = j - max(i, shadow)
+                if skipped > 0:
+                    self.stats.garbage_bytes += skipped
+                    self.last_error = RemoteProtocolError(
+                        DropReason.GARBAGE,
+                        f"{skipped} bytes before a start byte",
+                        bytes(buf[i : min(j, i + 64)]),
+                    )
                 i = j
                 continue
             if n - i < 3:
-                break
-            if magic == MAGIC_V1:
+                if not self._final:
+                    break
+                flen = n - i + 1  # a datagram ends inside this header: cut short
+            elif magic == MAGIC_V1:
                 flen = buf[i + 1] + _V1_OVERHEAD
             else:
                 flen = buf[i + 1] + _V2_OVERHEAD
                 if buf[i + 2] & _IFLAG_SIGNED:
                     flen += _SIGNATURE_LEN
             if n - i < flen:
-                break
-            frame = buf[i : i + flen]
-            i += flen
-            self._decode(frame, out)
+                if not self._final:
+                    # wait for the rest, unless a whole frame with a good CRC starts inside
+                    # the claimed span: then this start byte was false (line noise), and
+                    # waiting on it would hold up real frames (in lockstep, forever)
+                    resume = _first_good_frame(buf, i + 1, n)
+                    if resume is None:
+                        break
+                    if i >= shadow:
+                        self.stats.garbage_bytes += resume - i
+                    i = resume
+                    continue
+                # the datagram ends inside this frame: cut short, or a false start byte
+                if i >= shadow:
+                    self._count_drop(DropReason.TRUNCATED, f"{n - i} bytes", bytes(buf[i:]))
+                    shadow = n
+                i += 1
+                continue
+            reason = self._decode(buf[i : i + flen], out, count=i >= shadow)
+            if reason is None or reason in _SKIP_WHOLE:
+                i += flen
+            else:
+                if i >= shadow:
+                    shadow = i + flen
+                i += 1
         if i:
             del buf[:i]
+        self._shadow = max(0, shadow - i)
 
-    def _decode(self, frame: bytearray, out: list[MavMessage]) -> None:
+    def _decode(
+        self, frame: bytearray, out: list[MavMessage], *, count: bool = True
+    ) -> DropReason | None:
+        """Decode one frame into ``out``; the reason it was dropped, or None.
+
+        ``count`` False: a drop is not counted (a candidate inside a dropped frame's span).
+        """
         v2 = frame[0] == MAGIC_V2
         if v2 and frame[2] & ~_IFLAG_SIGNED:
-            self._count_drop(
-                DropReason.MALFORMED, f"unsupported incompat_flags 0x{frame[2]:02x}", frame
+            return self._drop(
+                DropReason.MALFORMED, f"unsupported incompat_flags 0x{frame[2]:02x}", frame, count
             )
-            return
         mav = self._mav
         signing = mav.signing
         restore: tuple[tuple[int, int, int], int | None] | None = None
@@ -496,19 +569,16 @@ class MavlinkCodec:
                 reason = DropReason.BAD_CRC
             else:
                 reason = DropReason.MALFORMED
-            self._count_drop(reason, detail, frame)
-            return
+            return self._drop(reason, detail, frame, count)
         except (struct.error, ValueError, TypeError, IndexError, KeyError, OverflowError) as exc:
             # pymavlink wraps its own failures in MAVError; this is defence in depth so that
             # a decoder bug triggered by outside data cannot stop the control loop.
             self._policy_frame = None
-            self._count_drop(DropReason.MALFORMED, f"decoder failed: {exc!r}", frame)
-            return
+            return self._drop(DropReason.MALFORMED, f"decoder failed: {exc!r}", frame, count)
         self._policy_frame = None
         if msg.get_msgId() < 0:  # MAVLink_unknown: the CRC cannot be checked without the XML
             msg_id = frame[5] if not v2 else frame[7] | frame[8] << 8 | frame[9] << 16
-            self._count_drop(DropReason.UNKNOWN_ID, f"msgid {msg_id}", frame)
-            return
+            return self._drop(DropReason.UNKNOWN_ID, f"msgid {msg_id}", frame, count)
         if restore is not None and not msg.get_signed():
             # a bad signature let in by the unsigned policy: keep the stream's timestamp
             self._restore_stream(*restore)
@@ -525,6 +595,14 @@ class MavlinkCodec:
                 stats.lost += gap
         self._last_seq[key_id] = seq
         out.append(msg)
+        return None
+
+    def _drop(
+        self, reason: DropReason, detail: str, frame: bytes | bytearray, count: bool
+    ) -> DropReason:
+        if count:
+            self._count_drop(reason, detail, frame)
+        return reason
 
     def _restore_stream(self, key: tuple[int, int, int], previous: int | None) -> None:
         stamps = self._mav.signing.stream_timestamps

@@ -135,12 +135,12 @@ class PtyUdpBridge:
                 self.vehicle_modes.append(int(m.custom_mode))
         self._datagrams += 1
         if self.noise and msgs and self._datagrams % 10 == 0:
-            # line noise before this datagram's frames: random bytes, and a frame whose CRC
-            # broke on the way; the real frames after them must still get through. (No stray
-            # start byte in the noise: a false 0xFD claims a length and, as in the MAVLink C
-            # library and pymavlink, the frames inside that length are dropped with it; in
-            # lockstep that loses the position the vehicle waits on. See the report.)
+            # line noise before this datagram's frames: random bytes with a stray start byte
+            # (a false header claiming a length that runs into the real frames), and a frame
+            # whose CRC broke on the way; the real frames after them must still get through
+            # at once (in lockstep the vehicle waits on the position among them)
             junk = bytes(b for b in self._rng.randbytes(40) if b not in (0xFD, 0xFE))
+            junk = junk[:20] + bytes((0xFD, 0xF0, 0x00)) + junk[20:]
             bad = bytearray(msgs[0].get_msgbuf())
             bad[-2] ^= 0xFF
             data = junk + bytes(bad) + data
@@ -209,8 +209,9 @@ async def test_companion_flies_over_a_serial_pty(tmp_path):
     # the noise was seen, counted and skipped by the companion's stream parser
     assert bridge.noise_injected > 200
     rx_counters = json.loads(text.split("counters: ", 1)[1].splitlines()[0])["mavlink_rx"]
-    assert rx_counters["bad_crc"] >= bridge.noise_injected
-    assert rx_counters["garbage_bytes"] > bridge.noise_injected
+    # each burst: ~40 random bytes, the false header and the broken frame; the parser
+    # resynced past them (as garbage: it found the next good frame inside the false claim)
+    assert rx_counters["garbage_bytes"] + 12 * rx_counters["bad_crc"] >= 40 * bridge.noise_injected
     records, st, undecoded = read_tlog(tlog)
     assert st.bad_records == 0
     assert undecoded == 0

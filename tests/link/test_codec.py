@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import random
 import struct
 from pathlib import Path
 
@@ -764,3 +765,64 @@ def test_pymavlink_uses_the_fast_crc() -> None:
     assert ardupilotmega.x25crc is ardupilotmega._x25crc_fast
     # and it computes CRC-16/MCRF4XX: the standard check value of "123456789"
     assert ardupilotmega.x25crc(b"123456789").crc == 0x6F91
+
+
+# -- resynchronisation after a false start byte -------------------------------------------
+
+
+def _noise(rng: random.Random, start: int) -> bytes:
+    """A burst of line noise holding one stray start byte (and no other)."""
+    pre = bytes(rng.choice([b for b in range(256) if b not in (0xFD, 0xFE)]) for _ in range(3))
+    post = bytes(rng.choice([b for b in range(256) if b not in (0xFD, 0xFE)]) for _ in range(6))
+    return pre + bytes([start]) + post
+
+
+@settings(max_examples=60, derandomize=True)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([0xFD, 0xFE]), st.integers(1, 64))
+def test_a_stray_start_byte_in_noise_loses_no_real_frame(seed, start, chunk):
+    """The MAVLink C library skips the length a false header claims (up to 280 bytes of the
+    real frames behind it); this codec resyncs one byte after the false start."""
+    rng = random.Random(seed)
+    _, frames = mixed_stream()
+    frames = frames * 3
+    data = b"".join(_noise(rng, start) + f for f in frames)
+    c = codec()
+    got = []
+    for k in range(0, len(data), chunk):
+        got.extend(c.receive_data(data[k : k + chunk]))
+    got.extend(c.receive_data(_noise(rng, 0x00)[:1] * 300))  # the last false start's tail
+    assert [bytes(m.get_msgbuf()) for m in got] == frames
+    # each false start is one dropped frame at most; the noise is garbage, nothing else
+    assert c.stats.dropped_frames <= len(frames)
+
+
+def test_a_datagram_with_a_false_start_keeps_its_real_frames():
+    _, frames = mixed_stream()
+    c = codec()
+    # a stray 0xFD claiming a 255-byte payload, then real frames: the claim runs past the
+    # datagram's end, so it is a truncated frame, and scanning resumes right after it
+    got = c.receive_datagram(b"\xfd\xff\x00" + b"".join(frames[:4]))
+    assert [bytes(m.get_msgbuf()) for m in got] == frames[:4]
+    assert c.stats.truncated == 1
+    assert c.stats.dropped_frames == 1
+    # a datagram that really ends in a cut frame still counts it, once
+    got = c.receive_datagram(frames[0] + frames[1][:-3])
+    assert [bytes(m.get_msgbuf()) for m in got] == frames[:1]
+    assert c.stats.truncated == 2
+    assert c.stats.dropped_frames == 2
+
+
+def test_a_false_start_does_not_hold_up_a_complete_frame_behind_it():
+    """In lockstep nothing more arrives until we answer: the real frame behind a false
+    header must come out now, not when 255 more bytes have arrived."""
+    _, frames = mixed_stream()
+    c = codec()
+    got = c.receive_data(b"\x11\xfd\xff\x00\x22" + frames[0])
+    assert [bytes(m.get_msgbuf()) for m in got] == frames[:1]
+    assert c.buffered == 0
+    # a real partial frame still waits for its rest
+    got = c.receive_data(frames[1][:-4])
+    assert got == []
+    assert c.buffered == len(frames[1]) - 4
+    got = c.receive_data(frames[1][-4:])
+    assert [bytes(m.get_msgbuf()) for m in got] == frames[1:2]
