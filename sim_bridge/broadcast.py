@@ -84,6 +84,7 @@ MQTT payload
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from collections.abc import Iterable, Sequence
@@ -91,7 +92,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final, Literal, Self
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from pydantic import Field, model_validator
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -293,6 +294,13 @@ class BroadcastOutput:
 # -- geometry -------------------------------------------------------------------------------
 
 
+@functools.cache
+def _arange(count: int) -> NDArray[np.int_]:
+    a = np.arange(count)
+    a.flags.writeable = False
+    return a
+
+
 def sector_distances(
     centers_ned_m: FloatArray,
     radii_m: FloatArray,
@@ -324,7 +332,7 @@ def sector_distances(
     de = centers_ned_m[cut, 1] - py
     dist = np.hypot(dn, de)
     bearing = np.arctan2(de, dn)
-    theta = first_bearing_rad + increment_rad * np.arange(count)
+    theta = first_bearing_rad + increment_rad * _arange(count)
     delta = np.remainder(theta[None, :] - bearing[:, None] + math.pi, _TWO_PI) - math.pi
     dstar = np.maximum(np.abs(delta) - 0.5 * abs(increment_rad), 0.0)
     d = dist[:, None]
@@ -375,8 +383,9 @@ def _vector(v: ArrayLike, n: int) -> FloatArray | None:
     a = v if isinstance(v, np.ndarray) and v.dtype == np.float64 else np.asarray(v, np.float64)
     if a.shape != (n,):
         return None
+    isfinite = math.isfinite
     for c in a.tolist():
-        if not math.isfinite(c):
+        if not isfinite(c):
             return None
     return a
 

@@ -28,6 +28,7 @@ so it stops growing as soon as the thrust vector is limited.
 from __future__ import annotations
 
 import math
+import struct
 
 from sim_bridge.control.config import ControllerConfig
 from sim_bridge.control.model import ControlModel
@@ -36,6 +37,7 @@ from sim_bridge.plant import TargetLocalNed
 __all__ = ["AxisMode", "PositionController"]
 
 _MAX_ERR_M = 1.0e6  # position errors beyond this are clipped (keeps every value finite)
+_TWO_DOUBLES = struct.Struct("<dd")
 
 
 class AxisMode:
@@ -96,6 +98,7 @@ class PositionController:
         self._yaw_sp = 0.0
         self._yaw_rate = 0.0
         self._yaw_latched = False
+        self._taken: bytes | None = None  # the setpoint last taken, as its bytes
         # state
         self._i = [0.0, 0.0, 0.0]
         self._v_prev: tuple[float, float, float] | None = None
@@ -146,6 +149,18 @@ class PositionController:
             if not self._holding:
                 self._latch_hold(position, velocity, yaw_rad)
             return
+        # the same setpoint again (every tick, most of the time) changes nothing: taking a
+        # setpoint is idempotent once taken (what it latches stays latched, the yaw modes
+        # switch only once), and nothing else writes what it sets but a hold
+        key = (
+            target.position_m.tobytes()
+            + target.velocity_mps.tobytes()
+            + target.accel_mps2.tobytes()
+            + _TWO_DOUBLES.pack(target.yaw_rad, target.yaw_rate_rps)
+        )
+        if key == self._taken and not self._holding:
+            return
+        self._taken = key
         self._holding = False
         # every tick (the same target most of the time): plain floats, locals, no calls
         # beyond isfinite
@@ -213,6 +228,7 @@ class PositionController:
     def _latch_hold(
         self, position: tuple[float, float, float], velocity: tuple[float, float, float], yaw: float
     ) -> None:
+        self._taken = None
         s = 0.5 / self._a_brake
         for k in range(3):
             v = velocity[k]
