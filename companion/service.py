@@ -269,24 +269,29 @@ class CompanionService:
 
     async def _rx(self, link: Any, stop: asyncio.Event) -> None:
         while not stop.is_set():
-            try:
-                async with asyncio.timeout(0.2):
-                    msg = await link.receive()
-            except TimeoutError:
-                continue
-            except LinkClosedError as exc:
-                if stop.is_set():
-                    return
-                await self._reopen(link, stop, exc)
-                continue
+            # everything already queued (a datagram's frames), else wait for one message
+            batch = link.drain()
+            if not batch:
+                try:
+                    async with asyncio.timeout(0.2):
+                        batch = [await link.receive()]
+                except TimeoutError:
+                    continue
+                except LinkClosedError as exc:
+                    if stop.is_set():
+                        return
+                    await self._reopen(link, stop, exc)
+                    continue
+                batch.extend(link.drain())
             now = self._clock()
-            self.stats.messages_in += 1
-            self.engage.handle(msg, now)
-            mid = msg.get_msgId()
-            if mid == MSG_LOCAL_POSITION_NED:
-                self._wake.set()
-            elif mid in OBSTACLE_MESSAGES:
-                self._obstacle_message(msg, now)
+            self.stats.messages_in += len(batch)
+            for msg in batch:
+                self.engage.handle(msg, now)
+                mid = msg.get_msgId()
+                if mid == MSG_LOCAL_POSITION_NED:
+                    self._wake.set()
+                elif mid in OBSTACLE_MESSAGES:
+                    self._obstacle_message(msg, now)
 
     async def _reopen(self, link: MessageLink, stop: asyncio.Event, exc: LinkClosedError) -> None:
         """The link closed by itself (a USB UART unplugged, a pty gone): open it again, with
