@@ -475,6 +475,11 @@ class ObstacleBroadcaster:
 
     # -- the step -----------------------------------------------------------------------------
 
+    def idle_at(self, t_s: float) -> bool:
+        """True when :meth:`step` at ``t_s`` would send and build nothing (so the caller
+        need not bring the world and the pose up to date for it)."""
+        return t_s >= self._t_s and not self._schedule.may_be_due(t_s)
+
     def step(
         self,
         t_s: float,

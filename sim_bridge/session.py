@@ -217,15 +217,17 @@ class SitlSession:
         """What the autopilot (and the world's broadcasts) queued, as (link, message)."""
         ap = self.autopilot
         pairs = ap.drain()
-        st = ap.state
-        cast = self.broadcaster.step(
-            ap.t_s, self.world.snapshot(), st.position_ned_m, st.quaternion_wxyz
-        )
-        if cast.messages:
-            for lk in self._links.codecs:
-                pairs.extend((lk, m) for m in cast.messages)
-        if cast.payload is not None:
-            self._payloads.append(cast.payload)
+        t_s = ap.t_s
+        if not self.broadcaster.idle_at(t_s):  # most frames: nothing due, world not read
+            st = ap.state
+            cast = self.broadcaster.step(
+                t_s, self.world.snapshot(), st.position_ned_m, st.quaternion_wxyz
+            )
+            if cast.messages:
+                for lk in self._links.codecs:
+                    pairs.extend((lk, m) for m in cast.messages)
+            if cast.payload is not None:
+                self._payloads.append(cast.payload)
         if self._extra is not None:
             for link, msg in self._extra(ap.t_s, self):
                 if link is None:

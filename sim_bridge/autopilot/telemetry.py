@@ -60,6 +60,10 @@ class Schedule:
         s = self._streams.get(msg_id)
         return None if s is None else s.interval_s
 
+    def may_be_due(self, now_s: float) -> bool:
+        """False when :meth:`due` would return nothing at ``now_s`` (a cheap look)."""
+        return now_s + 1e-9 >= self._next_s
+
     def due(self, now_s: float) -> list[int]:
         """Message ids due at ``now_s`` (each advanced past ``now_s``)."""
         out: list[int] = []

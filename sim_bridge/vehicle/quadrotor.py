@@ -221,6 +221,7 @@ class QuadrotorPlant:
         inner = ctrl.update_inner
         phys = dyn.step
         c = self.last_rotor_commands
+        motors = self.motors_enabled
         for _ in range(n):
             if count == 0:
                 x = dyn.x
@@ -229,8 +230,11 @@ class QuadrotorPlant:
                 ctrl.update_outer((x[0], x[1], x[2]), (x[3], x[4], x[5]), landed=dyn.landed)
                 count = every
             count -= 1
-            _, _, _, _, _, _, qw, qx, qy, qz, p, q, r = dyn.x
-            c = inner(qw, qx, qy, qz, p, q, r) if self.motors_enabled else _STOPPED
+            if motors:
+                _, _, _, _, _, _, qw, qx, qy, qz, p, q, r = dyn.x
+                c = inner(qw, qx, qy, qz, p, q, r)
+            else:
+                c = _STOPPED
             phys(c[0], c[1], c[2], c[3], wx, wy, wz)
         self._outer_count = count
         self.last_rotor_commands = c

@@ -79,3 +79,27 @@ def test_the_schedule_shortcut_matches_the_full_scan_through_interval_changes():
             else:
                 ref[mid] = [interval_us * 1e-6, t]
         assert sched.due(t) == _full_scan_due(ref, t)
+
+
+def test_an_idle_broadcaster_would_have_sent_nothing():
+    from sim_bridge.broadcast import BroadcastConfig, ObstacleBroadcaster
+
+    world = World(PAPER.obstacles, PAPER.workspace)
+    cast = ObstacleBroadcaster.for_obstacles(PAPER.obstacles, config=BroadcastConfig())
+    pose = (np.array([30.0, 0.0, -5.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    rng = np.random.default_rng(9)
+    t = 0.0
+    idle = busy = 0
+    for _ in range(3000):
+        t += float(rng.choice([0.0, 0.001, 0.01, 0.02, 0.07]))
+        world.advance_to(t)
+        was_idle = cast.idle_at(t)
+        out = cast.step(t, world.snapshot(), *pose)
+        if was_idle:
+            idle += 1
+            assert out.messages == []
+            assert out.payload is None
+        else:
+            busy += 1
+    assert idle > 1000
+    assert busy > 100
