@@ -51,3 +51,28 @@ def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys, personal
     for rec in iter_tlog(out / "flight.tlog"):
         names.add(rec.frame[7] if rec.frame[0] == 0xFD else rec.frame[5])
     assert {0, 32, 84, 251} <= names  # HEARTBEAT, LOCAL_POSITION_NED, setpoints, gains
+
+
+@pytest.mark.slow  # two 800 s flights: about a minute each on 2 cores
+@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+def test_demo_flies_the_paper_scenario_with_movers_over_mqtt(tmp_path, mqtt_broker, personality):
+    """The README's main command, end to end: the paper scenario, lockstep, both
+    personalities, the movers on a real Mosquitto: completed without a collision."""
+    from companion.demo import run_demo
+
+    m = run_demo(
+        scenario="paper",
+        out_dir=tmp_path / "demo",
+        personality=personality,
+        mqtt_url=mqtt_broker.url,
+    )
+    assert m["obstacle_source"] == "mqtt"
+    assert m["companion_exit_code"] == 0
+    assert m["sim_bridge_exit_code"] == 0
+    assert m["completed"], m
+    assert m["collisions"] == 0
+    assert m["limit_violations"] == 0
+    assert m["min_clearance_m"] > 0
+    assert 40 <= m["setpoint_rate_hz"] <= 60
+    # every mover was there, and the companion took them from the broker
+    assert set(m["min_clearance_by_obstacle_m"]) >= {"tree_1", "tree_2", "bird_1"}
