@@ -26,6 +26,14 @@ Pacing:
   answer the first position. Whenever it falls silent for ``lockstep_timeout_s`` of wall
   time, the loop paces at ``speed`` instead, so a peer that does not take part (MAVSDK, a
   ground station) never stalls it, and a lockstep peer that answers again re-engages.
+  While it waits, the loop reads the lockstep link's socket itself (``select``, in slices
+  of at most 20 ms, through the link's own receive path), not through the event loop: a
+  round trip through the selector, the reader callback and the inbox future costs more
+  than a frame of simulation. Every frame still gives the event loop one turn, so the MQTT
+  publisher, the other links and a stop request are served as before.
+
+The session encodes the frames (:meth:`~sim_bridge.session.SitlSession.outgoing`); the
+links only batch them into datagrams (:meth:`_SimUdpLink.send_frames_nowait`).
 
 Stopping: ``stop`` (an Event the CLI sets on SIGINT/SIGTERM), or ``duration_s`` of
 simulated time; both end every task cleanly and close the sockets.
