@@ -25,7 +25,14 @@ Recording: every frame in and out (the transport's raw hook) goes to the tlog wi
 wall-clock time, MAVProxy's link bits 0 (received) / 3 (sent); flushed at least every
 ``flush_interval_s`` so a kill loses at most that. The obstacle set each plan used goes
 into the tlog only (never on the link), from component 155 (MAV_COMP_ID_LOG), when it
-changes, at most ``record.obstacles_hz`` (companion.obstacles.record).
+changes, at most ``record.obstacles_hz`` (companion.obstacles.record). Every MQTT payload
+goes there too, exactly (companion.obstacles.feed_record: TUNNEL frames, tlog only, from
+component 155), so that ``companion replay`` re-applies it: a one-frame marker at the
+moment the subscriber applies it (the daemon's clock value it is applied with and how many
+received messages the ``rx`` task had taken in, so the replay puts it in the same order),
+and the payload itself, compressed, after the next setpoint went out (like the obstacle
+record: off the hot path), or at exit. The record-only frames share one sequence (a
+FrameEncoder: pymavlink's bytes, cheaper), so readers see no gaps.
 
 Failsafes (companion.control) are logged when they start and when they end, not every
 tick: stale position (warning, braking), planning failure (error, with the traceback,
@@ -60,6 +67,7 @@ from companion.io.tlog import LINK_RECEIVED, LINK_SENT, TlogWriter
 from companion.link.codec import MavlinkCodec, build_message, signing_timestamp_from_unix
 from companion.link.engage import Engagement
 from companion.link.vehicle import Part
+from companion.obstacles.feed_record import TUNNEL_PROTOTYPE, FeedRecorder
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
 from companion.obstacles.record import MISSION_PREFIX, RECORDER_COMPONENT_ID, ObstacleRecorder
 from companion.obstacles.store import ObstacleStore
@@ -67,6 +75,7 @@ from companion.planner.types import ObstacleSet
 from companion.scenario.models import load_scenario
 from companion.settings import CompanionConfig
 from companion.sim.runner import build_planner
+from sim_bridge.wire import FrameEncoder
 
 __all__ = ["CompanionService", "ServiceStats"]
 
@@ -79,6 +88,9 @@ FEED_SOURCE_MAVLINK = "mavlink"
 _BRAKE_REASONS = frozenset({Reason.STALE_POSITION, Reason.PLANNER_ERROR})
 #: reopening a link that closed by itself: first wait, longest wait (doubling), s
 REOPEN_BACKOFF_S = (0.5, 5.0)
+#: recorded MQTT payloads waiting for their data to be written: beyond this many (a starved
+#: control task), written at once
+_MAX_PENDING_FEEDS = 64
 #: NAMED_VALUE_FLOAT names of the planner's state of mind, in this order: k_a, k_b, zeta,
 #: the normalised error and its rate, and the error scale e_m
 _DIAGNOSTIC_NAMES = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
@@ -136,11 +148,11 @@ class CompanionService:
                 (lambda: signing_timestamp_from_unix(wall_clock())) if key is not None else None
             ),
         )
-        # frames that go only into the tlog (the obstacles used): their own component and
-        # sequence, so the autopilot's view of our sequence numbers has no gaps
-        self._record_codec = MavlinkCodec(
-            system_id=lk.system_id, component_id=RECORDER_COMPONENT_ID
-        )
+        # frames that go only into the tlog (the obstacles used, the MQTT feeds): their own
+        # component and sequence, so the autopilot's view of our sequence numbers has no gaps
+        self._record_enc = FrameEncoder(system_id=lk.system_id, component_id=RECORDER_COMPONENT_ID)
+        self.feed_recorder = FeedRecorder()
+        self._feeds_to_record: list[tuple[int, bytes]] = []
         self.obstacle_recorder = ObstacleRecorder(config.record.obstacles_hz)
         self._to_record: tuple[ObstacleSet, int] | None = None
         self._clock = clock
@@ -194,6 +206,7 @@ class CompanionService:
             self.notifier.stopping()
             logger.info("counters: %s", json.dumps(self.counters(link), separators=(",", ":")))
             if self.tlog is not None:
+                self._record_feeds()
                 self.tlog.close()
         return self.stats
 
@@ -263,7 +276,8 @@ class CompanionService:
                 client_id=m.client_id,
                 default_ttl_s=self.config.obstacles.default_ttl_s,
                 source=FEED_SOURCE_MQTT,
-            )
+            ),
+            on_payload=self._record_feed_mark,
         )
         return self.mqtt
 
@@ -364,6 +378,8 @@ class CompanionService:
             if self._to_record is not None:
                 self._record_obstacles(*self._to_record)
                 self._to_record = None
+            if self._feeds_to_record:
+                self._record_feeds()
             if self.tlog is not None:
                 self.tlog.maybe_flush(int(self._wall() * 1e6))
             if self.notifier.watchdog_interval_s is not None and now >= next_watchdog:
@@ -450,7 +466,7 @@ class CompanionService:
         """A STATUSTEXT (severity INFO) into the tlog only, from the recorder's component."""
         if self.tlog is not None:
             msg = build_message("STATUSTEXT", severity=6, text=text[:50])
-            self.tlog.write(int(self._wall() * 1e6), self._record_codec.send(msg), link=LINK_SENT)
+            self.tlog.write(int(self._wall() * 1e6), self._record_enc.encode(msg), link=LINK_SENT)
 
     def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int) -> None:
         """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""
@@ -459,7 +475,31 @@ class CompanionService:
             return
         stamp = int(self._wall() * 1e6)
         for m in msgs:
-            self.tlog.write(stamp, self._record_codec.send(m), link=LINK_SENT)
+            self.tlog.write(stamp, self._record_enc.encode(m), link=LINK_SENT)
+
+    def _record_feed_mark(self, raw: bytes, now_s: float) -> None:
+        """The MQTT subscriber is applying ``raw`` at ``now_s``: its marker, into the tlog
+        only, now (a few microseconds); its data after the next setpoint (_record_feeds)."""
+        if self.tlog is None:
+            return
+        n, mark, keep = self.feed_recorder.mark(len(raw), now_s, self.stats.messages_in)
+        frame = self._record_enc.frame(TUNNEL_PROTOTYPE, mark)
+        self.tlog.write(int(self._wall() * 1e6), frame, link=LINK_SENT)
+        if keep:
+            self._feeds_to_record.append((n, raw))
+            if len(self._feeds_to_record) > _MAX_PENDING_FEEDS:
+                self._record_feeds()
+
+    def _record_feeds(self) -> None:
+        """The data of the MQTT payloads marked since the last call, into the tlog only."""
+        pending, self._feeds_to_record = self._feeds_to_record, []
+        if self.tlog is None or not pending:
+            return
+        stamp = int(self._wall() * 1e6)
+        write, frame, rec = self.tlog.write, self._record_enc.frame, self.feed_recorder
+        for n, raw in pending:
+            for payload in rec.data(n, raw):
+                write(stamp, frame(TUNNEL_PROTOTYPE, payload), link=LINK_SENT)
 
     def _diagnostics(self, d: Decision) -> None:
         g = self.planner.diagnostics

@@ -16,7 +16,9 @@ and turns every message into obstacles in an
   TTLs count in the same time as the control loop's. All of a message's work is the
   synchronous :meth:`~MqttObstacleSubscriber.handle_payload`, usable (and tested) without
   a broker: ``decode_payload`` -> ``to_obstacle_set(home_wgs84=...)`` -> ``store.upsert(
-  source, obstacles, now_s, ttl_s=per-obstacle TTLs, scan=feed.source)``. A feed is a whole
+  source, obstacles, now_s, ttl_s=per-obstacle TTLs, scan=feed.source)``, preceded by the
+  optional ``on_payload(raw, now_s)`` hook (the daemon records every payload there, at the
+  point it is applied: :mod:`companion.obstacles.feed_record`). A feed is a whole
   snapshot, so an obstacle missing from a publisher's newer message is removed at once
   (the scan key is the feed's ``source`` field, so two publishers on one topic do not
   erase each other); each obstacle's TTL is its ``ttl_s``, else ``default_ttl_s``, else
@@ -185,13 +187,21 @@ class SubscriberStats:
 class MqttObstacleSubscriber:
     """Feeds an ObstacleStore from one MQTT topic filter (see the module notes)."""
 
-    def __init__(self, *, config: MqttSubscriberConfig | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        config: MqttSubscriberConfig | None = None,
+        on_payload: Callable[[bytes, float], None] | None = None,
+    ) -> None:
         cfg = MqttSubscriberConfig() if config is None else config
         if not isinstance(cfg, MqttSubscriberConfig):
             raise MqttSubscriberError(
                 f"config: must be an MqttSubscriberConfig, got {type(cfg).__name__}"
             )
+        if on_payload is not None and not callable(on_payload):
+            raise MqttSubscriberError("on_payload: a callable (raw, now_s) or None")
         self.config = cfg
+        self.on_payload = on_payload
         self.url: BrokerUrl = parse_broker_url(cfg.url)
         self._username = self.url.username if self.url.username is not None else cfg.username
         self._password = (
@@ -216,7 +226,13 @@ class MqttObstacleSubscriber:
     # -- one message (synchronous; no broker needed) -------------------------------------------
 
     def handle_payload(self, store: ObstacleStore, raw: bytes, now_s: float) -> bool:
-        """Decode ``raw`` and put its obstacles in ``store`` at ``now_s``; False if refused."""
+        """Decode ``raw`` and put its obstacles in ``store`` at ``now_s``; False if refused.
+
+        ``on_payload(raw, now_s)``, when given, is called first, for every payload: the
+        point where the feed is applied (the flight recorder's hook; it must not raise).
+        """
+        if self.on_payload is not None:
+            self.on_payload(raw, now_s)
         s = self.stats
         s.messages += 1
         s.last_message_s = now_s

@@ -52,10 +52,13 @@ import numpy as np
 
 from companion.control import ControlLoop, Decision
 from companion.geo import global_to_ned, ned_to_global
+from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
 from companion.link.codec import MavMessage
 from companion.link.engage import setpoint_message
 from companion.link.vehicle import Part, VehicleTracker
+from companion.obstacles.feed_record import FeedProblem
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
+from companion.obstacles.record import RECORDER_COMPONENT_ID
 from companion.obstacles.store import ObstacleStore
 from companion.planner.planner import Planner
 from companion.planner.types import FloatArray, ObstacleSet, VehicleState
@@ -66,6 +69,7 @@ from companion.replay.timeline import (
     MSG_LOCAL_POSITION_NED,
     MSG_NAMED_VALUE_FLOAT,
     MSG_SET_POSITION_TARGET_LOCAL_NED,
+    MSG_TUNNEL,
     OBSTACLE_MESSAGE_IDS,
     Event,
     Session,
@@ -87,6 +91,8 @@ __all__ = [
 #: The obstacle feeds whose loss the daemon watches (its FEED_SOURCE_* names).
 _FEED_MQTT: Final = "mqtt"
 _FEED_MAVLINK: Final = "mavlink"
+#: the replayed subscriber warns once per session at most (the summary has its counters)
+_MQTT_LOG_INTERVAL_S: Final = 1.0e12
 _VELOCITY_IGNORE_BITS: Final = 0b111000  # type_mask bits 3..5: vx, vy, vz ignored
 _F32: Final = struct.Struct("<f")
 _SP_FLOAT_FIELDS: Final = ("vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")
@@ -249,6 +255,11 @@ class ReplayResult:
     obstacle_ids: set[str] = field(default_factory=set)
     planner_errors: list[str] = field(default_factory=list)
     late_intake_decisions: int = 0  # recorded decisions that had taken in more (see notes)
+    mqtt_feeds: int = 0  # recorded MQTT payloads applied (handle_payload)
+    mqtt_valid: int = 0  # of which the subscriber took
+    mqtt_bad: dict[str, int] = field(default_factory=dict)  # refused, by PayloadProblem
+    mqtt_obstacles: int = 0  # obstacles the store took from them
+    feed_problems: dict[str, int] = field(default_factory=dict)  # not replayable, by kind
 
 
 class _SessionRun:
@@ -278,6 +289,15 @@ class _SessionRun:
             )
         )
         self.recorded = bool(session.controllers)
+        self.mqtt = MqttObstacleSubscriber(
+            config=MqttSubscriberConfig(
+                default_ttl_s=ob.default_ttl_s,
+                source=_FEED_MQTT,
+                log_interval_s=_MQTT_LOG_INTERVAL_S,
+            )
+        )
+        # the recorder's frames (tlog only) of the recorded companions' systems
+        self.record_only = frozenset(a << 8 | RECORDER_COMPONENT_ID for a, _ in session.controllers)
         self.use_global = session.local_positions == 0 and session.global_positions > 0
         self.global_origin: tuple[float, float, float, float, float, float] | None = None
         if self.use_global:
@@ -332,6 +352,9 @@ class _SessionRun:
                 continue
             if mid == MSG_NAMED_VALUE_FLOAT:
                 continue
+            if mid == MSG_TUNNEL:
+                self._mqtt_feed(ev, t)
+                continue
             if self.recorded:
                 self.backlog.append(ev)
                 continue
@@ -348,7 +371,54 @@ class _SessionRun:
         if self.pending is not None:
             self._flush_pending()
         self._catch_up(None)
+        self._mqtt_stats()
         return self.summary
+
+    def _mqtt_feed(self, ev: Event, t: float) -> None:
+        """A recorded MQTT payload: applied as the daemon applied it, at this record.
+
+        Recorded decisions: first the received messages the daemon's receive task had taken
+        in before it (the marker's count), then the payload through the daemon's own
+        subscriber into the store, at the marker's record time; later take-ins are not
+        earlier than it (as the daemon handled them after it).
+        """
+        rf = self.timeline.feeds.get(ev.record)
+        if rf is None:
+            return
+        raw = rf.payload()
+        if raw is FeedProblem.NOT_RECORDED:  # the daemon refused it unread (too large)
+            self.out.mqtt_feeds += 1
+            bad = self.out.mqtt_bad
+            bad["too_large"] = bad.get("too_large", 0) + 1
+            return
+        if isinstance(raw, FeedProblem):
+            fp = self.out.feed_problems
+            fp[raw.value] = fp.get(raw.value, 0) + 1
+            return
+        if self.recorded:
+            self._take_in_count(rf.taken_in)
+            t = max(t, self.handled_s)
+            self.handled_s = t
+        self.out.mqtt_feeds += 1
+        self.mqtt.handle_payload(self.store, raw, t)
+
+    def _mqtt_stats(self) -> None:
+        st, out = self.mqtt.stats, self.out
+        out.mqtt_valid += st.valid
+        out.mqtt_obstacles += st.obstacles
+        for kind, n in st.bad.items():
+            out.mqtt_bad[kind.value] = out.mqtt_bad.get(kind.value, 0) + n
+
+    def _take_in_count(self, taken_in: int) -> None:
+        """Handle the received messages among the first ``taken_in`` of the daemon's run."""
+        backlog = self.backlog
+        ordinal = self.timeline.rx_ordinal
+        upto = 0
+        n = len(backlog)
+        while upto < n and ordinal[backlog[upto].record] <= taken_in:
+            upto += 1
+        if upto:
+            self._take_in(backlog[upto - 1].record)
 
     def _catch_up(self, stamp: int | None) -> None:
         """Recorded decisions: take in what the daemon had taken in when it decided.
@@ -406,6 +476,7 @@ class _SessionRun:
         sizes = self.timeline.frame_sizes
         srcs = self.timeline.record_sources
         ours = self.controller_keys
+        record_only = self.record_only
         start = index
         while start > 0 and srcs[start - 1] not in ours and start - 1 > self.session.first_index:
             start -= 1
@@ -414,8 +485,16 @@ class _SessionRun:
         n = len(sizes)
         last = self.session.last_index
         while i <= last and i < n:
-            if srcs[i] in ours:
+            s = srcs[i]
+            if s in ours:
                 return i - 1
+            if s in record_only:
+                # written between two datagrams (a datagram's frames are recorded at once)
+                if i > index:
+                    return i - 1
+                size = 0
+                i += 1
+                continue
             f = sizes[i]
             if size and size + f > DATAGRAM_BYTES:
                 if i > index:

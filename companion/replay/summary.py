@@ -73,6 +73,15 @@ def summarize(
         warnings.append(f"the last record is truncated ({st.truncated_bytes} bytes skipped)")
     if result.planner_errors:
         warnings.append(f"{len(result.planner_errors)} planner errors: braked and held")
+    feed_bad = dict(result.feed_problems)
+    for kind, n in timeline.feed_problems.items():
+        feed_bad[kind.value] = feed_bad.get(kind.value, 0) + n
+    if result.feed_problems:
+        warnings.append(
+            f"{sum(result.feed_problems.values())} recorded MQTT feeds could not be replayed "
+            f"({', '.join(f'{k} {v}' for k, v in sorted(result.feed_problems.items()))}): "
+            "decisions after them may differ"
+        )
     bad_by_kind = dict(st.rejected_by_reason)
     if st.framing_bad_regions:
         bad_by_kind["bad_framing"] = st.framing_bad_regions
@@ -109,6 +118,12 @@ def summarize(
         "obstacles_parsed": result.obstacles_parsed,
         "obstacle_ids": len(result.obstacle_ids),
         "late_intake_decisions": result.late_intake_decisions,
+        "mqtt_feeds": result.mqtt_feeds,
+        "mqtt_feeds_valid": result.mqtt_valid,
+        "mqtt_feeds_bad_by_kind": dict(sorted(result.mqtt_bad.items())),
+        "mqtt_obstacles": result.mqtt_obstacles,
+        "mqtt_feed_records_bad": sum(feed_bad.values()),
+        "mqtt_feed_records_bad_by_kind": dict(sorted(feed_bad.items())),
         "planner_errors": result.planner_errors[:10],
         "warnings": warnings,
         "outputs": outputs or {},
@@ -143,6 +158,12 @@ def format_summary(s: dict[str, Any]) -> str:
     )
     lines.append(
         f"  obstacles {s['obstacle_messages']:,} messages, {s['obstacle_ids']} distinct obstacles"
+        + (
+            f"; {s['mqtt_feeds']:,} recorded MQTT feeds applied ({s['mqtt_feeds_valid']:,} "
+            f"valid), {s['mqtt_feed_records_bad']} unusable"
+            if s["mqtt_feeds"] or s["mqtt_feed_records_bad"]
+            else ""
+        )
     )
     if s["max_abs_diff_mps"] is None:
         lines.append(

@@ -28,7 +28,17 @@ returns a :class:`Timeline`:
   one is one of the project's own flights; its decisions can be replayed one for one.
 * **events**: only the messages the replay reads (:data:`KEPT_MESSAGE_IDS`), with their
   record index and timestamp (MAVProxy's link bits, the low 2 bits, cleared and kept
-  apart). Everything else is counted and dropped, so a long log costs little memory.
+  apart), and the markers of the recorded MQTT feeds. Everything else is counted and
+  dropped, so a long log costs little memory.
+* **recorded MQTT feeds** (:mod:`companion.obstacles.feed_record`): the TUNNEL frames the
+  daemon writes for every MQTT payload it applied. Each marker is an event at its record;
+  the payload's data frames (written later) are collected by a
+  :class:`~companion.obstacles.feed_record.FeedRecordReader` and kept compressed,
+  ``Timeline.feeds`` by the marker's record index; frames that do not fit are counted in
+  ``Timeline.feed_problems``. ``Timeline.rx_ordinal`` gives, per record, how many records
+  received by the daemon (link bits 0, its convention for frames in) there were up to and
+  including it since its run began (the ``FPID mission:`` STATUSTEXT it writes first): a
+  marker's count of messages taken in places the feed among them.
 
 Link bits are kept but never trusted for direction: logs written without MAVProxy's
 convention (QGroundControl, Mission Planner) have arbitrary low bits.
@@ -41,9 +51,17 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Final, NamedTuple
 
-from companion.io.tlog import TlogStats
+from companion.io.tlog import LINK_RECEIVED, TlogStats
 from companion.link.codec import MAGIC_V1, MavlinkCodec, MavMessage, dialect
 from companion.link.vehicle import VehicleTracker
+from companion.obstacles.feed_record import (
+    FEED_DATA,
+    FEED_MARK,
+    FeedProblem,
+    FeedRecordReader,
+    RecordedFeed,
+)
+from companion.obstacles.record import MISSION_PREFIX, RECORDER_COMPONENT_ID
 
 __all__ = [
     "KEPT_MESSAGE_IDS",
@@ -72,6 +90,8 @@ MSG_NAMED_VALUE_FLOAT: Final = int(dialect.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT)
 MSG_OBSTACLE_DISTANCE: Final = int(dialect.MAVLINK_MSG_ID_OBSTACLE_DISTANCE)
 MSG_OBSTACLE_DISTANCE_3D: Final = int(dialect.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D)
 MSG_ADSB_VEHICLE: Final = int(dialect.MAVLINK_MSG_ID_ADSB_VEHICLE)
+MSG_TUNNEL: Final = int(dialect.MAVLINK_MSG_ID_TUNNEL)
+MSG_STATUSTEXT: Final = int(dialect.MAVLINK_MSG_ID_STATUSTEXT)
 
 OBSTACLE_MESSAGE_IDS: Final = frozenset(
     {MSG_OBSTACLE_DISTANCE, MSG_OBSTACLE_DISTANCE_3D, MSG_ADSB_VEHICLE}
@@ -159,6 +179,9 @@ class Timeline:
     rejected_indices: frozenset[int]  # records the codec refused (never copied on)
     frame_sizes: array[int]  # per record: the frame's length in bytes
     record_sources: array[int]  # per record: system << 8 | component (0: refused frame)
+    rx_ordinal: array[int] = field(default_factory=lambda: array("I"))  # see module notes
+    feeds: dict[int, RecordedFeed] = field(default_factory=dict)  # by marker record index
+    feed_problems: dict[FeedProblem, int] = field(default_factory=dict)
 
 
 class TimelineBuilder:
@@ -181,6 +204,9 @@ class TimelineBuilder:
         self._rejected: list[int] = []
         self._sizes: array[int] = array("H")
         self._record_sources: array[int] = array("H")
+        self._rx_ordinal: array[int] = array("I")
+        self._rx_count = 0
+        self._feeds = FeedRecordReader()
         self._index = 0
 
     @property
@@ -194,6 +220,9 @@ class TimelineBuilder:
         st = self.stats
         st.records += 1
         t_us = timestamp_us & ~3
+        if timestamp_us & 3 == LINK_RECEIVED:
+            self._rx_count += 1
+        self._rx_ordinal.append(self._rx_count)
         last = self._last_t_us
         session = self._session
         if session is None or (last is not None and abs(t_us - last) > SESSION_GAP_S * 1e6):
@@ -239,6 +268,15 @@ class TimelineBuilder:
                 self._last_boot_ms = boot
         session.messages += 1
         if mid not in KEPT_MESSAGE_IDS:
+            if mid == MSG_TUNNEL and int(msg.payload_type) in (FEED_MARK, FEED_DATA):
+                if self._feeds.feed(msg, index, t_us) is not None:
+                    session.events.append(Event(index, t_us, timestamp_us & 3, msg))
+            elif (
+                mid == MSG_STATUSTEXT
+                and src[1] == RECORDER_COMPONENT_ID
+                and str(msg.text).startswith(MISSION_PREFIX)
+            ):
+                self._rx_count = 0  # a daemon run begins: it counts from 0
             return
         if mid == MSG_NAMED_VALUE_FLOAT:
             name = msg.name
@@ -268,6 +306,9 @@ class TimelineBuilder:
             frozenset(self._rejected),
             self._sizes,
             self._record_sources,
+            self._rx_ordinal,
+            dict(self._feeds.feeds),
+            dict(self._feeds.problems),
         )
 
     # ------------------------------------------------------------------ internals

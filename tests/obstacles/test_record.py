@@ -2,15 +2,33 @@
 
 from __future__ import annotations
 
+import json
+import os
+import struct
+from pathlib import Path
+from typing import Any
+
 import numpy as np
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
 from companion.io.tlog import iter_tlog
-from companion.link.codec import MavlinkCodec, build_message
+from companion.link.codec import MavlinkCodec, build_message, dialect
+from companion.obstacles.feed_record import (
+    DATA_BYTES_PER_FRAME,
+    FEED_DATA,
+    FEED_MARK,
+    TUNNEL_PROTOTYPE,
+    FeedProblem,
+    FeedRecorder,
+    FeedRecordReader,
+    is_feed_record,
+)
 from companion.obstacles.record import ObstacleRecorder, ObstacleRecordReader
+from companion.obstacles.schema import MAX_PAYLOAD_BYTES, decode_payload
 from companion.planner.types import ObstacleSet
+from sim_bridge.wire import FrameEncoder
 
 
 def oset(ids: list[str], xs: list[float] | None = None) -> ObstacleSet:
@@ -190,3 +208,142 @@ def test_the_tlog_names_the_mission_first(crossing_flight) -> None:
     assert m.get_type() == "STATUSTEXT"
     assert m.get_srcComponent() == 155
     assert m.text == "FPID mission: crossing"
+
+
+# ---------------------------------------------------------------- the MQTT feed record
+
+
+def feed_frames(raws: list[bytes], now_s: float = 12.5, taken_in: int = 7) -> list[bytes]:
+    """Each payload's marker and then its data, framed as the daemon frames them."""
+    enc = FrameEncoder(system_id=1, component_id=155)
+    rec = FeedRecorder()
+    out: list[bytes] = []
+    for raw in raws:
+        n, mark, keep = rec.mark(len(raw), now_s, taken_in)
+        out.append(enc.frame(TUNNEL_PROTOTYPE, mark))
+        if keep:
+            out.extend(enc.frame(TUNNEL_PROTOTYPE, p) for p in rec.data(n, raw))
+    return out
+
+
+def read_feeds(frames: list[bytes]) -> FeedRecordReader:
+    rx = MavlinkCodec(system_id=255, component_id=190)
+    reader = FeedRecordReader()
+    for i, f in enumerate(frames):
+        m = rx.receive_frame(f)
+        if m is not None:
+            assert is_feed_record(m)
+            reader.feed(m, i, i * 1000)
+    return reader
+
+
+def test_feed_record_round_trips_exactly() -> None:
+    payload = b'{"schema":"fpid-apfm/obstacles","obstacles":[]}' * 40 + b"\x00\x00"
+    raws = [payload, b"", b"\x00" * 1000, bytes(range(256)) * 3]
+    frames = feed_frames(raws, now_s=1234.000123456789, taken_in=2**40 + 3)
+    # standard MAVLink 2 TUNNEL frames: pymavlink's own parser takes every one
+    mav = dialect.MAVLink(None)
+    mav.robust_parsing = True
+    msgs = [mav.parse_char(f) for f in frames]
+    assert all(m is not None and m.get_type() == "TUNNEL" for m in msgs)
+    assert {m.payload_type for m in msgs} == {FEED_MARK, FEED_DATA}
+    assert all(m.payload_type > 32767 for m in msgs)  # the local range of common.xml
+    reader = read_feeds(frames)
+    assert reader.problems == {}
+    feeds = list(reader.feeds.values())
+    assert [f.payload() for f in feeds] == raws
+    assert [f.number for f in feeds] == [0, 1, 2, 3]
+    assert all(f.now_s == 1234.000123456789 for f in feeds)  # the daemon's clock, exact
+    assert all(f.taken_in == 2**40 + 3 for f in feeds)
+    assert feeds[0].record == 0
+    # data frames are full but the last; the JSON compresses
+    assert len(frames) - 4 < len(payload) // DATA_BYTES_PER_FRAME
+
+
+@given(st.lists(st.binary(max_size=3000), min_size=1, max_size=4))
+def test_any_payloads_round_trip(raws: list[bytes]) -> None:
+    reader = read_feeds(feed_frames(raws))
+    assert [f.payload() for f in reader.feeds.values()] == raws
+    assert reader.problems == {}
+
+
+def test_lost_or_corrupted_data_is_reported_never_raised() -> None:
+    raw = os.urandom(2000)  # incompressible: 17 data frames a feed
+    frames = feed_frames([raw, raw, raw])
+    per = len(frames) // 3
+    assert per > 10
+    f0, f1, f2 = frames[:per], frames[per : 2 * per], frames[2 * per :]
+    # feed 0: one data frame lost (as a CRC failure drops it)
+    del f0[3]
+    # feed 1: a data frame's bytes changed, with a valid CRC (framed again)
+    m = MavlinkCodec(system_id=255, component_id=190).receive_frame(f1[2])
+    assert m is not None
+    data = bytearray(m.payload)
+    data[40] ^= 0xFF
+    body = struct.pack("<HBBB", FEED_DATA, 0, 0, m.payload_length) + bytes(data)
+    f1[2] = FrameEncoder(system_id=1, component_id=155).frame(
+        TUNNEL_PROTOTYPE, body.rstrip(b"\x00")
+    )
+    # feed 2: the log ends in the middle of its data
+    reader = read_feeds(f0 + f1 + f2[:-5])
+    got = [f.payload() for f in reader.feeds.values()]
+    assert got == [FeedProblem.MISSING_DATA, FeedProblem.CORRUPT_DATA, FeedProblem.MISSING_DATA]
+
+
+def test_oversized_payloads_are_marked_not_kept_and_strays_counted() -> None:
+    rec = FeedRecorder()
+    n, mark, keep = rec.mark(MAX_PAYLOAD_BYTES + 1, 1.0, 0)
+    assert (n, keep) == (0, False)
+    enc = FrameEncoder(system_id=1, component_id=155)
+    stray = enc.frame(TUNNEL_PROTOTYPE, FeedRecorder().data(9, b"x" * 10)[0])
+    bad_version = enc.frame(
+        TUNNEL_PROTOTYPE,
+        struct.pack("<HBBB", FEED_MARK, 0, 0, 26) + struct.pack("<BBIdQI", 9, 1, 0, 0.0, 0, 0),
+    )
+    reader = read_feeds([enc.frame(TUNNEL_PROTOTYPE, mark), stray, bad_version])
+    assert [f.payload() for f in reader.feeds.values()] == [FeedProblem.NOT_RECORDED]
+    assert reader.problems == {FeedProblem.STRAY_DATA: 1, FeedProblem.BAD_MARKER: 1}
+
+
+def test_the_daemon_records_its_mqtt_feeds_in_the_tlog_only(crossing_mqtt_flight) -> None:
+    """Every payload the MQTT subscriber took is in the tlog, whole, from component 155,
+    on link 3, and none of it went out on the link (the link's frame count is the tlog's
+    sent records from the companion's own component)."""
+    rx = MavlinkCodec(system_id=255, component_id=190)
+    reader = FeedRecordReader()
+    sent_by_link = 0
+    tunnels = 0
+    for i, r in enumerate(iter_tlog(crossing_mqtt_flight / "flight.tlog")):
+        m = rx.receive_frame(r.frame)
+        assert m is not None
+        src = (m.get_srcSystem(), m.get_srcComponent())
+        if m.get_type() == "TUNNEL":
+            tunnels += 1
+            assert src == (1, 155)
+            assert r.link == 3
+            reader.feed(m, i, r.timestamp_us)
+        elif r.link == 3 and src == (1, 191):
+            sent_by_link += 1
+    counters = _counters(crossing_mqtt_flight / "companion.log")
+    assert counters["link"]["tx_frames"] == sent_by_link
+    assert reader.problems == {}
+    feeds = list(reader.feeds.values())
+    assert len(feeds) == counters["mqtt"]["messages"] > 100
+    assert tunnels > len(feeds)
+    payloads = [f.payload() for f in feeds]
+    assert all(isinstance(p, bytes) for p in payloads)
+    decoded = [decode_payload(p) for p in payloads if isinstance(p, bytes)]
+    assert [d.seq for d in decoded] == list(range(len(decoded)))  # every one, in order
+    clocks = [f.now_s for f in feeds]
+    assert clocks == sorted(clocks)  # the daemon's monotonic clock
+    taken = [f.taken_in for f in feeds]
+    assert taken == sorted(taken)
+    assert 0 < taken[-1] <= counters["service"]["messages_in"]
+
+
+def _counters(log: Path) -> dict[str, Any]:
+    for line in log.read_text().splitlines():
+        if "counters: " in line:
+            out: dict[str, Any] = json.loads(line.split("counters: ", 1)[1])
+            return out
+    raise AssertionError(f"no counters line in {log}")
