@@ -15,8 +15,10 @@ them as named values):
   so an id string cannot go in it.
 
 Values are float32 (the messages' type): ~10 um at 100 m, plenty for plots and for
-re-planning that does not have to be bit-identical. The encoder is pure (it returns the
-messages); :class:`ObstacleRecordReader` turns a message stream back into snapshots.
+re-planning that does not have to be bit-identical (the MQTT payloads themselves are recorded
+exactly, for bit-identical replay, by :mod:`companion.obstacles.feed_record`). The encoder
+is pure (it returns the messages); :class:`ObstacleRecordReader` turns a message stream
+back into snapshots.
 """
 
 from __future__ import annotations

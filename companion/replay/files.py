@@ -2,12 +2,13 @@
 
 ``replay.tlog`` is the flight as the replayed companion would have lived it: every record
 of the input (the vehicle's telemetry, the ground station's, with their timestamps and
-link bits) except the recorded setpoints and ``FPID_*`` diagnostics, which are replaced
-by the replay's own -- SET_POSITION_TARGET_LOCAL_NED and NAMED_VALUE_FLOAT FPID_KA, KB,
-ZETA, E, DE, EM, as the daemon sends them, MAVLink 2 from the configured companion ids,
-on MAVProxy's link 3 (sent) -- at the records where it decided. Records the codec refused
-are dropped. Any pymavlink tool reads it, and so do ``companion report`` and the demo's
-metrics, as they read a flight of the daemon.
+link bits) except the recorded setpoints and ``FPID_*`` diagnostics, which are replaced by
+the replay's own -- SET_POSITION_TARGET_LOCAL_NED and NAMED_VALUE_FLOAT FPID_KA, KB, ZETA,
+E, DE, EM, as the daemon sends them, MAVLink 2 from the configured companion ids, on
+MAVProxy's link 3 (sent) -- at the records where it decided. Records the codec refused are
+dropped; the recorder's own records (component 155: the obstacle snapshots, the recorded
+MQTT feeds) are copied like the rest. Any pymavlink tool reads it, and so do ``companion
+report`` and the demo's metrics, as they read a flight of the daemon.
 """
 
 from __future__ import annotations

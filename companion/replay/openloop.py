@@ -8,7 +8,9 @@ in record order, with the daemon's own pieces, fresh for every session: a
 :class:`~companion.obstacles.store.ObstacleStore` holding the configuration's static
 obstacles plus what the log's obstacle messages (OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE,
 ADSB_VEHICLE) say, parsed by :class:`~companion.obstacles.mavlink.MavlinkObstacleParser`
-exactly as :class:`~companion.service.CompanionService` does, and the planner inside a
+exactly as :class:`~companion.service.CompanionService` does, and the MQTT payloads the
+daemon recorded (:mod:`companion.obstacles.feed_record`), applied through the daemon's own
+:meth:`~companion.io.mqtt.MqttObstacleSubscriber.handle_payload`, and the planner inside a
 :class:`~companion.control.ControlLoop` (the daemon's failsafes: stale position, planning
 error, obstacle feed lost). The clock of all of them is the record timestamp in seconds
 (never going back within a session). The replayed companion is taken to have been running
@@ -28,6 +30,36 @@ When the planner decides (the *plan points*):
 * **Positions** -- any other log: a decision at every fresh position from the vehicle (as
   the daemon wakes on each LOCAL_POSITION_NED), and the watchdog's brake-and-hold once the
   position is older than ``position_stale_s`` at a later record.
+
+Recorded MQTT feeds: each payload is applied at its marker's record (where the daemon's
+MQTT task applied it: before every decision recorded after it, after every decision
+recorded before it), at the marker's record time. With recorded decisions, the received
+messages the daemon had taken in before the feed (the marker's count, against
+``Timeline.rx_ordinal``) are taken in first, so the store sees MAVLink and MQTT updates in
+the daemon's order (the snapshot's order, and with it the planner's sums, follow it);
+what was received before it but taken in after it comes after, at no earlier time. TTLs
+come from the payload (``ttl_s``) or the configured default, as in the daemon. A feed whose
+record is damaged or missing is counted (``feed_problems``) and skipped.
+
+Datagrams: the daemon takes in one datagram's messages at once, so the replay rebuilds
+them from the log: a new one after each of our answers, after a record-only frame of the
+recorder (component 155: written between datagrams), when :data:`DATAGRAM_BYTES` would be
+exceeded, or after a gap of more than :data:`DATAGRAM_GAP_US` between received records.
+
+Time: the replay's clock is the record timestamps; the daemon's was its monotonic clock.
+Both count the same intervals, but a decision is stamped when its setpoint is written
+(its planning latency after the daemon read its clock), a feed when it is applied. So a
+decision the daemon made within its own latency (telemetry in to setpoint out, measured
+0.7 to 1.1 ms p50 and 2.2 to 2.9 ms p99 on a loaded 2-core machine) *before* a boundary
+of the store -- an MQTT obstacle's expiry (its last feed + its TTL),
+a source falling silent for ``obstacle_feed_stale_s`` (the feed-lost cap), likewise for
+MAVLink obstacles and ``position_stale_s`` -- is replayed as just after it: that decision
+alone sees the obstacle gone or the cap on (and the planner's memory may carry a small
+difference on). With decisions 20 ms apart (50 Hz) that is a chance of a few percent per
+boundary (latency / period); steady feeds (at their rate, well inside their TTLs) never
+meet one, an outage meets one per expiry instant and one for the cap (a 3 s broker outage
+replays exactly in the tests). Closing it needs the daemon's clock at each decision in the
+record; the marker already keeps it, exact, for each feed.
 
 The position source is LOCAL_POSITION_NED when the session has any from the vehicle;
 otherwise GLOBAL_POSITION_INT converted to local NED around a home: the session's first
@@ -100,6 +132,11 @@ _SP_INT_FIELDS: Final = ("time_boot_ms", "type_mask", "coordinate_frame")
 _GAIN_NAMES: Final = ("k_a", "k_b", "zeta")
 #: The largest datagram a sender of this project packs frames into (send_batch_nowait).
 DATAGRAM_BYTES: Final = 1400
+#: Received records further apart than this were not in one datagram: the daemon records a
+#: datagram's frames in one loop (a few us each), and the next datagram only after its event
+#: loop came round again. Telemetry not paced by our answers (``companion run`` in real
+#: time, sim-bridge ``--speed``) can bring two datagrams before the control task runs.
+DATAGRAM_GAP_US: Final = 150
 
 Gains = tuple[float, float, float, float, float, float]
 _Saved = tuple[Any, Any, Any, Any, Any]
@@ -428,9 +465,9 @@ class _SessionRun:
         is taken in. So a decision stamped ``S`` saw the messages up to the end of the
         datagram that carried the position stamped ``S``, and not those recorded after it
         (received, and recorded, while the decision was pending). The datagrams are
-        rebuilt from the frame sizes as the sender packs them (:data:`DATAGRAM_BYTES` at
-        most, a fresh datagram after each of our answers). A decision without such a
-        position (the watchdog's) saw everything received.
+        rebuilt from the log (module notes: sizes as the sender packs them, a fresh one
+        after each of our answers, record-only frames and gaps in the record times). A
+        decision without such a position (the watchdog's) saw everything received.
         """
         backlog = self.backlog
         if not backlog:
@@ -475,6 +512,8 @@ class _SessionRun:
         """Index of the last record in the datagram that carried record ``index``."""
         sizes = self.timeline.frame_sizes
         srcs = self.timeline.record_sources
+        times = self.timeline.record_t_us
+        timed = len(times) == len(sizes)
         ours = self.controller_keys
         record_only = self.record_only
         start = index
@@ -496,7 +535,9 @@ class _SessionRun:
                 i += 1
                 continue
             f = sizes[i]
-            if size and size + f > DATAGRAM_BYTES:
+            if size and (
+                size + f > DATAGRAM_BYTES or (timed and times[i] - times[i - 1] > DATAGRAM_GAP_US)
+            ):
                 if i > index:
                     return i - 1
                 size = 0

@@ -180,6 +180,7 @@ class Timeline:
     frame_sizes: array[int]  # per record: the frame's length in bytes
     record_sources: array[int]  # per record: system << 8 | component (0: refused frame)
     rx_ordinal: array[int] = field(default_factory=lambda: array("I"))  # see module notes
+    record_t_us: array[int] = field(default_factory=lambda: array("q"))  # per record, us
     feeds: dict[int, RecordedFeed] = field(default_factory=dict)  # by marker record index
     feed_problems: dict[FeedProblem, int] = field(default_factory=dict)
 
@@ -205,6 +206,7 @@ class TimelineBuilder:
         self._sizes: array[int] = array("H")
         self._record_sources: array[int] = array("H")
         self._rx_ordinal: array[int] = array("I")
+        self._t_us: array[int] = array("q")
         self._rx_count = 0
         self._feeds = FeedRecordReader()
         self._index = 0
@@ -223,6 +225,7 @@ class TimelineBuilder:
         if timestamp_us & 3 == LINK_RECEIVED:
             self._rx_count += 1
         self._rx_ordinal.append(self._rx_count)
+        self._t_us.append(t_us)
         last = self._last_t_us
         session = self._session
         if session is None or (last is not None and abs(t_us - last) > SESSION_GAP_S * 1e6):
@@ -307,6 +310,7 @@ class TimelineBuilder:
             self._sizes,
             self._record_sources,
             self._rx_ordinal,
+            self._t_us,
             dict(self._feeds.feeds),
             dict(self._feeds.problems),
         )

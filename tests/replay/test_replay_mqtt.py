@@ -145,19 +145,23 @@ def test_damaged_feed_records_are_counted_and_replay_goes_on(
     damaged = tmp_path / "damaged.tlog"
     _rewrite(crossing_mqtt_flight / "flight.tlog", damaged, damage)
     assert done == {"crc", "lost", "bytes"}
+    last = list(iter_tlog(damaged))[-1]
+    last_msg = MavlinkCodec(system_id=250, component_id=250).receive_frame(last.frame)
+    cut_feed = last_msg is not None and _is_feed(last_msg, FEED_DATA)  # written at exit
     size = damaged.stat().st_size
     with damaged.open("r+b") as fh:
-        fh.truncate(size - 60)  # the last record cut short
+        fh.truncate(size - len(last.frame) // 2)  # the last record cut short
     s = _replay(damaged, crossing_mqtt_flight / "companion.toml", tmp_path / "out")
     bad = s["mqtt_feed_records_bad_by_kind"]
-    assert bad["missing_data"] == 2  # the CRC failure drops its frame; the lost frame
+    # the CRC failure drops its frame; the lost frame; the cut one if it held feed data
+    assert bad["missing_data"] == 2 + cut_feed
     assert bad["corrupt_data"] == 1
     assert bad["bad_marker"] == 1
     assert s["mqtt_feed_records_bad"] == sum(bad.values())
     assert s["bad_records"] >= 1  # the frame with the bad CRC
     assert s["truncated_records"] == 1
     counters = _counters(crossing_mqtt_flight / "companion.log")
-    assert s["mqtt_feeds"] == counters["mqtt"]["messages"] - 4
+    assert s["mqtt_feeds"] == counters["mqtt"]["messages"] - 4 - cut_feed
     assert any("could not be replayed" in w for w in s["warnings"])
     # a feed missing at 10 Hz of simulated time is superseded by the next one (each is a
     # whole snapshot): the setpoints still match, almost all of them exactly
@@ -192,3 +196,76 @@ def test_pymavlink_reads_the_mqtt_flight_without_bad_data(
     assert kinds[FEED_MARK] == counters["mqtt"]["messages"]
     assert kinds[FEED_DATA] >= kinds[FEED_MARK]
     assert counts["SET_POSITION_TARGET_LOCAL_NED"] > 1000
+
+
+SIM_BRIDGE_MQTT_ONLY = """
+[session.broadcast.obstacle_distance]
+enabled = false
+[session.broadcast.obstacle_distance_3d]
+enabled = false
+[session.broadcast.adsb]
+enabled = false
+"""
+
+
+@pytest.mark.slow
+async def test_broker_outage_flight_replays_exactly(tmp_path: Path, mqtt_broker: Any) -> None:
+    """``companion run`` in real time (sim-bridge at 4x, movers on MQTT only) through a
+    3 s broker outage: the movers expire by their TTL and the feed-lost cap engages and
+    lifts, all by the daemon's clock; the replay, on record timestamps, decides the same
+    at every setpoint (telemetry not paced by our answers: two datagrams can arrive
+    before a decision, told apart by the record times)."""
+    import asyncio
+
+    from tests.e2e.harness import (
+        free_udp_port,
+        reaped,
+        running_service,
+        start_sim_bridge,
+        stop_process,
+        wait_for,
+        write_companion_toml,
+    )
+
+    port = free_udp_port()
+    cfg = write_companion_toml(
+        tmp_path / "companion.toml",
+        endpoint=f"udpin:127.0.0.1:{port}",
+        tlog=tmp_path / "flight.tlog",
+        mqtt_url=mqtt_broker.url,
+    )
+    sim_cfg = tmp_path / "sim_bridge.toml"
+    sim_cfg.write_text(SIM_BRIDGE_MQTT_ONLY)
+    async with running_service(cfg, port) as run:
+        svc = run.service
+        sim = start_sim_bridge(
+            f"udpout:127.0.0.1:{port}",
+            log=tmp_path / "sim_bridge.log",
+            speed=4.0,
+            mqtt_url=mqtt_broker.url,
+            config=sim_cfg,
+        )
+        with reaped(sim):
+            await wait_for(
+                lambda: svc.engage.engaged and svc.store.source_stats("mqtt").obstacles > 0,
+                40,
+                "engaged, movers known",
+            )
+            await asyncio.sleep(1.0)
+            await asyncio.to_thread(mqtt_broker.stop)
+            await asyncio.sleep(3.0)
+            await asyncio.to_thread(mqtt_broker.start)
+            assert svc.mqtt is not None
+            sub = svc.mqtt.stats
+            await wait_for(lambda: sub.reconnects == 1, 10, "the subscriber to reconnect")
+            await asyncio.sleep(1.5)
+            stop_process(sim)
+    expired = svc.store.source_stats("mqtt").expired
+    capped = svc.control.stats.capped
+    assert expired > 0
+    assert capped > 20
+    s = _replay(tmp_path / "flight.tlog", cfg, tmp_path / "out")
+    assert s["mqtt_feeds"] == sub.messages
+    assert s["decisions_by_reason"].get("feed_lost_capped", 0) >= capped - 2
+    assert s["recorded_setpoints"] > 500
+    assert s["exact_setpoints"] == s["compared_setpoints"] == s["recorded_setpoints"]
