@@ -240,6 +240,7 @@ class CompanionService:
                 "valid": m.valid,
                 "bad": {k.value: v for k, v in m.bad.items()},
                 "rejected": m.rejected,
+                "static_shadowed": m.static_shadowed,
                 "seq_gaps": m.seq_gaps,
                 "connects": m.connects,
                 "reconnects": m.reconnects,

@@ -169,7 +169,8 @@ class SubscriberStats:
     valid: int = 0  # decoded and handed to the store
     bad: dict[PayloadProblem, int] = field(default_factory=dict)  # refused, by kind
     obstacles: int = 0  # obstacles the store took
-    rejected: int = 0  # obstacles the store refused (bad values, static ids, full)
+    rejected: int = 0  # obstacles the store refused (bad values, out of order, full)
+    static_shadowed: int = 0  # reports of configured (static) ids: the configuration wins
     seq_gaps: int = 0  # messages missed, from the feeds' seq numbers
     connects: int = 0  # successful connections, the first included
     reconnects: int = 0  # successful connections after the first
@@ -251,13 +252,18 @@ class MqttObstacleSubscriber:
         self._seq[feed.source] = feed.seq
         default = self.config.default_ttl_s
         ttls = [o.ttl_s if o.ttl_s is not None else default for o in feed.obstacles]
+        src = store.source_stats(self.config.source)
+        shadowed0 = src.static_shadowed
         taken = store.upsert(
             self.config.source, obstacles, now_s, ttl_s=ttls, scan=feed.source or ""
         )
         s.obstacles += taken
-        if taken < obstacles.count:
-            s.rejected += obstacles.count - taken
-            self._trouble(f"store refused {obstacles.count - taken} obstacles", now_s)
+        shadowed = store.source_stats(self.config.source).static_shadowed - shadowed0
+        s.static_shadowed += shadowed
+        refused = obstacles.count - taken - shadowed
+        if refused > 0:
+            s.rejected += refused
+            self._trouble(f"store refused {refused} obstacles", now_s)
         self._notify()
         return True
 

@@ -18,10 +18,11 @@ Merging (one namespace of ids)
     latest upsert of an id wins whole (position, velocity, shape, source, TTL): the same
     intruder reported by MQTT and by ADS-B under the same id is one obstacle that follows
     whichever report came last. Sources that do not want to merge choose distinct ids (the
-    MAVLink parser prefixes its own). Two exceptions, both counted as ``rejected`` on the
-    writing source: an id that is static (the operator's configuration is not overridden
-    by a feed), and an upsert whose ``now_s`` is earlier than the entry's last write (a
-    late, out-of-order report never replaces a newer one).
+    MAVLink parser prefixes its own). Two exceptions: an id that is static (the operator's
+    configuration is not overridden by a feed; counted as ``static_shadowed`` on the writing
+    source, not as an error: a perception feed that also reports the configured mast is
+    normal), and an upsert whose ``now_s`` is earlier than the entry's last write (a late,
+    out-of-order report never replaces a newer one; counted as ``rejected``).
 
 Scans (whole snapshots)
     ``upsert(..., scan=KEY)`` says that the obstacles given are the *whole* current view of
@@ -121,7 +122,8 @@ class SourceStats:
 
     updates: int = 0  # upsert calls
     obstacles: int = 0  # obstacles accepted (new or refreshed)
-    rejected: int = 0  # obstacles refused: bad values, static id, out of order, store full
+    rejected: int = 0  # obstacles refused: bad values, out of order, store full
+    static_shadowed: int = 0  # reports of a configured (static) id: the configuration wins
     expired: int = 0  # entries of this source that outlived their TTL
     removed: int = 0  # entries dropped because a newer scan of theirs no longer had them
     evicted: int = 0  # entries dropped to make room (the store was full)
@@ -295,7 +297,10 @@ class ObstacleStore:
         taken = 0
         for ob, ttl in zip(obs, ttls, strict=True):
             oid = ob.id
-            if not isinstance(oid, str) or oid in seen or oid in self._static:
+            if oid in self._static:
+                st.static_shadowed += 1
+                continue
+            if not isinstance(oid, str) or oid in seen:
                 st.rejected += 1
                 continue
             entry = self._entry(source, scan, ob, now, now + ttl)

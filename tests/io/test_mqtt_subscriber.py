@@ -149,13 +149,27 @@ def test_handle_payload_merges_ttls_seq_and_bad_kinds() -> None:
     assert pos.tolist() == pytest.approx([10.0, -5.0, -20.0], abs=1e-6)
 
 
-def test_store_refusals_are_counted() -> None:
+def test_store_refusals_are_counted(caplog) -> None:
     store = ObstacleStore(default_ttl_s=1.0, max_obstacles=2)
     store.set_static([Obstacle("a", (0.0, 0.0, 0.0), 1.0)])
     sub = MqttObstacleSubscriber()
-    assert sub.handle_payload(store, feed(0, ids=("a", "b")), 0.0)
+    with caplog.at_level("WARNING"):
+        assert sub.handle_payload(store, feed(0, ids=("a", "b")), 0.0)
     assert sub.stats.obstacles == 1
-    assert sub.stats.rejected == 1  # "a" is static
+    # "a" is configured: the feed reporting it too is normal, counted apart, no warning
+    assert sub.stats.static_shadowed == 1
+    assert sub.stats.rejected == 0
+    assert "refused" not in caplog.text
+    # a full store (static "a" + "b") refuses a third id: that is an error, and said so
+    with caplog.at_level("WARNING"):
+        assert sub.handle_payload(store, feed(1, ids=("c",)), 1.0)
+    assert sub.stats.obstacles == 2  # "c" took the oldest dynamic entry's place
+    store2 = ObstacleStore(default_ttl_s=1.0, max_obstacles=1)
+    store2.set_static([Obstacle("a", (0.0, 0.0, 0.0), 1.0)])
+    with caplog.at_level("WARNING"):
+        assert sub.handle_payload(store2, feed(2, ids=("z",)), 2.0)
+    assert sub.stats.rejected == 1
+    assert "store refused 1 obstacles" in caplog.text
 
 
 # -- against a real broker -------------------------------------------------------------------

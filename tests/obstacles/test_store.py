@@ -108,7 +108,9 @@ def test_static_never_expire_and_are_not_overridden() -> None:
     assert s.snapshot(0.0).ids == ("pole",)
     assert s.snapshot(1e9).ids == ("pole",)
     assert s.upsert("mqtt", [ob("pole", 99.0)], 1.0) == 0
-    assert s.source_stats("mqtt").rejected == 1
+    # a feed reporting the configured pole too is normal: shadowed, not an error
+    assert s.source_stats("mqtt").rejected == 0
+    assert s.source_stats("mqtt").static_shadowed == 1
     assert s.snapshot(1.0).center_ned_m[0, 0] == 5.0
     assert s.source_of("pole") == "config"
     with pytest.raises(ObstacleStoreError):
