@@ -64,6 +64,7 @@ from companion.io.keys import read_signing_key
 from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
 from companion.io.systemd import Notifier
 from companion.io.tlog import LINK_RECEIVED, LINK_SENT, TlogWriter
+from companion.link.clock import VehicleClock
 from companion.link.codec import MavlinkCodec, build_message, signing_timestamp_from_unix
 from companion.link.engage import Engagement
 from companion.link.vehicle import Part
@@ -157,6 +158,9 @@ class CompanionService:
         self._to_record: tuple[ObstacleSet, int] | None = None
         self._clock = clock
         self._wall = wall_clock
+        # the engagement's timers and the vehicle state's ages: never slower than the
+        # vehicle (a SITL faster than real time); obstacles keep the companion's clock
+        self.vclock = VehicleClock()
         self.notifier = notifier or Notifier()
         self.stats = ServiceStats()
         self.tlog: TlogWriter | None = None
@@ -300,9 +304,13 @@ class CompanionService:
                 batch.extend(link.drain())
             now = self._clock()
             self.stats.messages_in += len(batch)
+            vclock = self.vclock
+            vehicle = self.engage.vehicle
             for msg in batch:
-                self.engage.handle(msg, now)
                 mid = msg.get_msgId()
+                if mid == MSG_LOCAL_POSITION_NED and msg.get_srcSystem() == vehicle.system_id:
+                    vclock.observe(msg.time_boot_ms, now)
+                self.engage.handle(msg, vclock.now(now))
                 if mid == MSG_LOCAL_POSITION_NED:
                     self._wake.set()
                 elif mid in OBSTACLE_MESSAGES:
@@ -388,7 +396,7 @@ class CompanionService:
                 next_watchdog = now + self.notifier.watchdog_interval_s
         # stopping: brake, so the vehicle holds instead of flying the last setpoint
         if self._was_streaming and self.engage.should_stream() and link.is_open:
-            now = self._clock()
+            now = self.vclock.now(self._clock())
             d = self.control.decide(None, float("inf"), ObstacleSet.empty(), feed_lost=False)
             stamp = self.engage.vehicle.local.time_boot_ms if self.engage.vehicle.local else 0
             for _ in range(3):
@@ -398,14 +406,15 @@ class CompanionService:
 
     def _step(self, now: float) -> None:
         eng = self.engage
-        eng.tick(now)
+        vnow = self.vclock.now(now)  # the engagement's and the vehicle state's clock
+        eng.tick(vnow)
         for ev in eng.drain_events():
             text = str(ev)
             self.stats.engage_events.append(text)
             logger.info("engage: %s", text)
         v = eng.vehicle
-        age = v.age_s(Part.LOCAL_POSITION, now)
-        state = v.to_vehicle_state(now)
+        age = v.age_s(Part.LOCAL_POSITION, vnow)
+        state = v.to_vehicle_state(vnow)
         self.store.expire(now)
         obstacles = self.store.snapshot(now)
         stale = self.config.failsafe.obstacle_feed_stale_s
@@ -420,7 +429,7 @@ class CompanionService:
             self._to_record = (obstacles, d.time_boot_ms)
         # every tick: the planner's setpoint while streaming, PX4's keep-alive brake while
         # HELD (so the pilot can hand the vehicle back by switching to OFFBOARD), else none
-        if eng.setpoint(d.setpoint, d.time_boot_ms, now) is not None:
+        if eng.setpoint(d.setpoint, d.time_boot_ms, vnow) is not None:
             self.stats.setpoints_sent += 1
             self._was_streaming = self._was_streaming or eng.should_stream()
         if state is not None:

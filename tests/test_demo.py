@@ -36,8 +36,12 @@ def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys, personal
         ]
     )
     m = json.loads(capsys.readouterr().out)
-    assert rc in (0, 1)
-    assert rc == (0 if m["completed"] and m["collisions"] == 0 else 1)
+    # the whole crossing, without touching a mover (they are timed to meet the vehicle on
+    # its path: a companion that engaged late, leaving the vehicle hovering at the start,
+    # was hit there)
+    assert m["completed"], m
+    assert m["collisions"] == 0, m["min_clearance_by_obstacle_m"]
+    assert rc == 0
     assert m["obstacle_source"] == "mavlink"
     assert m["personality"] == personality
     assert m["companion_exit_code"] == 0  # SIGTERM: clean stop
