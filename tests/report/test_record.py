@@ -10,15 +10,12 @@ from __future__ import annotations
 
 import json
 import re
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from companion import service
-from companion.demo import run_demo
-from companion.io.mosquitto import MosquittoBroker, find_mosquitto
 from companion.io.tlog import LINK_SENT, TlogWriter, iter_tlog
 from companion.link.codec import MavlinkCodec, build_message
 from companion.obstacles.record import ObstacleRecorder
@@ -154,25 +151,7 @@ def test_without_the_record_the_log_reports_and_the_default_config_are_used(
 # -- a crossing flight with the MQTT feed: the scenario's ids in the record -----------------
 
 
-@pytest.fixture(scope="module")
-def crossing_mqtt_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Crossing flown with the obstacles on MQTT too (sim-bridge publishes the scenario's
-    obstacles under their ids), 45 s of the 90 (all five pass the vehicle by then)."""
-    binary = find_mosquitto()
-    if binary is None:
-        pytest.fail("no mosquitto binary found (set $MOSQUITTO or install mosquitto)")
-    out = tmp_path_factory.mktemp("crossing_mqtt")
-    broker = MosquittoBroker(binary=binary, workdir=Path(tempfile.mkdtemp(dir=out)))
-    broker.start()
-    try:
-        m = run_demo(
-            scenario="crossing", out_dir=out, personality="px4", mqtt_url=broker.url, duration_s=45
-        )
-    finally:
-        broker.stop()
-    if m["obstacle_source"] != "mqtt" or m["companion_exit_code"] != 0:
-        pytest.fail(f"the MQTT flight did not fly as asked: {m}; see {out}/companion.log")
-    return out
+# ``crossing_mqtt_flight``: the session's MQTT-fed crossing flight (tests/flights.py)
 
 
 def test_mqtt_flight_without_config_has_the_scenarios_obstacles(
