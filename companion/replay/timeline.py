@@ -126,6 +126,9 @@ class Event(NamedTuple):
     msg: MavMessage
 
 
+_MAX_T_US = (1 << 63) - 4  # the largest stamp the timeline keeps (int64, link bits 0)
+
+
 @dataclass(slots=True)
 class ReadStats:
     """What the tlog held (see the module notes for what counts as a bad record)."""
@@ -221,7 +224,9 @@ class TimelineBuilder:
         self._index = index + 1
         st = self.stats
         st.records += 1
-        t_us = timestamp_us & ~3
+        # a corrupted stamp can be any 64-bit value: beyond year 292,000 it is held there
+        # (signed 64-bit microseconds), so the timeline's arrays and arithmetic stay valid
+        t_us = min(timestamp_us & ~3, _MAX_T_US)
         if timestamp_us & 3 == LINK_RECEIVED:
             self._rx_count += 1
         self._rx_ordinal.append(self._rx_count)

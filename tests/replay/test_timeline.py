@@ -191,3 +191,13 @@ def test_corrupted_input_never_crashes_the_replay(
 
 
 _SLICE = b"".join(ts.to_bytes(8, "big") + fr for ts, fr in _records("ardusub_rov_2023.tlog", 900))
+
+
+def test_a_corrupted_stamp_beyond_int64_is_held_not_a_crash(setup: ReplaySetup) -> None:
+    """Found by the fuzz test above in CI: a flipped high byte made a stamp over 2**63."""
+    recs = [(ts, fr) for ts, fr in _records("ardusub_rov_2023.tlog", 300)]
+    recs[100] = ((1 << 64) - 1, recs[100][1])  # the largest 8-byte stamp, link bits 3
+    tl = build_timeline(recs, tlog_stats=TlogStats())
+    assert tl.stats.records == 300
+    assert max(tl.record_t_us) < 1 << 63
+    run_open_loop(tl, setup)
