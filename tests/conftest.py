@@ -12,11 +12,14 @@ from hypothesis import HealthCheck, settings
 
 from companion.config import config_dir
 
-settings.register_profile("default", deadline=None, suppress_health_check=[HealthCheck.too_slow])
-settings.register_profile(
-    "ci", deadline=None, max_examples=200, suppress_health_check=[HealthCheck.too_slow]
-)
-settings.load_profile("default")
+# default: the same examples every run (derived from each test's name), so a green run on
+# one machine is green on a clean checkout; "explore" (HYPOTHESIS_PROFILE=explore) draws
+# new random examples, more of them, to hunt for bugs (a failure prints its seed and the
+# falsifying example: add it to the test with @example)
+_QUIET = [HealthCheck.too_slow]
+settings.register_profile("default", deadline=None, derandomize=True, suppress_health_check=_QUIET)
+settings.register_profile("explore", deadline=None, max_examples=300, suppress_health_check=_QUIET)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "default"))
 
 CONFIGS = config_dir()
 
