@@ -6,9 +6,12 @@ from __future__ import annotations
 import json
 import math
 
+import pytest
+
 from companion.cli import main
 
 
+@pytest.mark.slow  # ~45 s: it flies the daemon in real time and a short demo (CI runs it)
 def test_bench_quick_json_has_every_key(capsys):
     assert main(["bench", "--quick", "--json"]) == 0
     r = json.loads(capsys.readouterr().out)
