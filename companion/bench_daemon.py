@@ -40,6 +40,7 @@ from typing import Any, Self
 
 import numpy as np
 
+from companion.demo import free_udp_port, write_companion_toml
 from companion.io.mosquitto import MosquittoBroker, find_mosquitto
 from companion.io.tlog import LINK_RECEIVED, LINK_SENT, iter_tlog
 from companion.link.codec import MavlinkCodec
@@ -177,41 +178,6 @@ def _wait_streaming(tlog: Path, timeout_s: float, alive: Callable[[], bool]) -> 
     return False
 
 
-def _config(path: Path, port: int, mqtt_port: int, tlog: Path, scenario: Path) -> None:
-    path.write_text(
-        "\n".join(
-            [
-                "[link]",
-                f'endpoint = "udpin:127.0.0.1:{port}"',
-                "[mission]",
-                f'scenario = "{scenario}"',
-                "[engage]",
-                "allow_arm = true",
-                "allow_takeoff = true",
-                "[obstacles]",
-                "max_obstacles = 256",
-                "[mqtt]",
-                "enabled = true",
-                f'url = "mqtt://127.0.0.1:{mqtt_port}"',
-                f'topic = "{_TOPIC}"',
-                "[record]",
-                f'tlog = "{tlog}"',
-                "[log]",
-                'level = "warning"',
-                "",
-            ]
-        )
-    )
-
-
-def _free_udp_port() -> int:
-    import socket  # noqa: PLC0415
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def bench_daemon_realtime(
     *, warmup_s: float = 60.0, window_s: float = 20.0, n_obstacles: int = 100
 ) -> dict[str, Any]:
@@ -235,10 +201,17 @@ def bench_daemon_realtime(
 def _measure(
     d: Path, mqtt_port: int, scenario: Path, warmup_s: float, window_s: float, n: int
 ) -> dict[str, Any]:
-    port = _free_udp_port()
+    port = free_udp_port()
     tlog = d / "flight.tlog"
-    cfg = d / "companion.toml"
-    _config(cfg, port, mqtt_port, tlog, scenario)
+    cfg = write_companion_toml(
+        d / "companion.toml",
+        endpoint=f"udpin:127.0.0.1:{port}",
+        scenario=scenario,
+        tlog=tlog,
+        mqtt_url=f"mqtt://127.0.0.1:{mqtt_port}",
+        mqtt_topic=_TOPIC,
+        extra='[obstacles]\nmax_obstacles = 256\n[log]\nlevel = "warning"\n',
+    )
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     with (
         _Publisher(mqtt_port, n, 10.0) as pub,

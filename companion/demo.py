@@ -33,15 +33,59 @@ from companion.scenario.metrics import FlightMetrics
 from companion.scenario.models import Scenario, load_scenario, resolve_scenario_path
 from companion.scenario.world import World
 
-__all__ = ["broker_reachable", "metrics_from_tlog", "run_demo"]
+__all__ = [
+    "broker_reachable",
+    "free_udp_port",
+    "metrics_from_tlog",
+    "run_demo",
+    "write_companion_toml",
+]
 
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 
 
-def _free_udp_port() -> int:
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def write_companion_toml(
+    path: Path,
+    *,
+    endpoint: str,
+    scenario: str | Path,
+    tlog: Path,
+    mqtt_url: str | None = None,
+    mqtt_enabled: bool | None = None,
+    mqtt_topic: str | None = None,
+    extra: str = "",
+) -> Path:
+    """The demo's companion configuration: it arms and takes off by itself.
+
+    ``mqtt_enabled`` defaults to whether ``mqtt_url`` is given; ``extra`` is appended
+    verbatim (more TOML sections). Strings are written as TOML basic strings.
+    """
+    enabled = mqtt_url is not None if mqtt_enabled is None else mqtt_enabled
+    lines = [
+        "[link]",
+        f"endpoint = {json.dumps(endpoint)}",
+        "[mission]",
+        f"scenario = {json.dumps(str(scenario))}",
+        "[engage]",
+        "allow_arm = true",
+        "allow_takeoff = true",
+        "[mqtt]",
+        f"enabled = {'true' if enabled else 'false'}",
+    ]
+    if mqtt_url is not None:
+        lines.append(f"url = {json.dumps(mqtt_url)}")
+    if mqtt_topic is not None:
+        lines.append(f"topic = {json.dumps(mqtt_topic)}")
+    lines += ["[record]", f"tlog = {json.dumps(str(tlog))}", ""]
+    path.write_text("\n".join(lines) + extra)
+    return path
 
 
 def _port_bound(port: int) -> bool:
@@ -148,27 +192,15 @@ def run_demo(
     out_dir.mkdir(parents=True, exist_ok=True)
     tlog = out_dir / "flight.tlog"
     tlog.unlink(missing_ok=True)
-    port = _free_udp_port()
+    port = free_udp_port()
     use_mqtt = broker_reachable(mqtt_url)
-    cfg = out_dir / "companion.toml"
-    cfg.write_text(
-        "\n".join(
-            [
-                "[link]",
-                f'endpoint = "udpin:127.0.0.1:{port}"',
-                "[mission]",
-                f"scenario = {json.dumps(str(sc_path))}",
-                "[engage]",
-                "allow_arm = true",
-                "allow_takeoff = true",
-                "[mqtt]",
-                f"enabled = {'true' if use_mqtt else 'false'}",
-                f'url = "{mqtt_url}"',
-                "[record]",
-                f"tlog = {json.dumps(str(tlog))}",
-                "",
-            ]
-        )
+    cfg = write_companion_toml(
+        out_dir / "companion.toml",
+        endpoint=f"udpin:127.0.0.1:{port}",
+        scenario=sc_path,
+        tlog=tlog,
+        mqtt_url=mqtt_url,
+        mqtt_enabled=use_mqtt,
     )
     t0 = time.perf_counter()
     with (out_dir / "companion.log").open("wb") as clog:

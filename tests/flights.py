@@ -15,19 +15,13 @@ Register with ``pytest_plugins = ["tests.flights"]`` (done in ``tests/conftest.p
 
 from __future__ import annotations
 
-import socket
 from pathlib import Path
 
 import pytest
 
 from companion.demo import run_demo
+from companion.io.mosquitto import free_port
 from tests.mqtt_broker import running_broker
-
-
-def _closed_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture(scope="session")
@@ -37,7 +31,7 @@ def crossing_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
         scenario="crossing",
         out_dir=out,
         personality="px4",
-        mqtt_url=f"mqtt://127.0.0.1:{_closed_tcp_port()}",  # no broker: MAVLink obstacles
+        mqtt_url=f"mqtt://127.0.0.1:{free_port()}",  # no broker: MAVLink obstacles
     )
     if m["companion_exit_code"] != 0 or m["setpoints_sent"] < 100:
         pytest.fail(f"the recorded flight did not fly: {m}; see {out}/companion.log")

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
+from companion import demo
 from companion.io.tlog import LINK_SENT, TlogStats, iter_tlog
 from companion.link.codec import MavlinkCodec
 from companion.link.engage import BRAKE_HOLD_TYPE_MASK
@@ -36,12 +37,6 @@ from companion.settings import load_companion_config
 ROOT = Path(__file__).resolve().parents[2]
 HOST = "127.0.0.1"
 PX4_OFFBOARD = 6 << 16  # custom_mode of PX4's OFFBOARD (main mode 6)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
 
 
 def udp_port_bound(port: int) -> bool:
@@ -54,32 +49,12 @@ def udp_port_bound(port: int) -> bool:
 
 
 def write_companion_toml(
-    path: Path,
-    *,
-    endpoint: str,
-    tlog: Path,
-    scenario: str = "crossing",
-    mqtt_url: str | None = None,
-    extra: str = "",
+    path: Path, *, endpoint: str, tlog: Path, mqtt_url: str | None = None
 ) -> Path:
-    """A companion configuration that arms and takes off by itself (as the demo's)."""
-    lines = [
-        "[link]",
-        f'endpoint = "{endpoint}"',
-        "[mission]",
-        f'scenario = "{scenario}"',
-        "[engage]",
-        "allow_arm = true",
-        "allow_takeoff = true",
-        "[record]",
-        f"tlog = {json.dumps(str(tlog))}",
-        "[mqtt]",
-        f"enabled = {'true' if mqtt_url else 'false'}",
-    ]
-    if mqtt_url:
-        lines.append(f'url = "{mqtt_url}"')
-    path.write_text("\n".join(lines) + "\n" + extra)
-    return path
+    """The demo's self-arming configuration (companion.demo), flying the crossing scenario."""
+    return demo.write_companion_toml(
+        path, endpoint=endpoint, scenario="crossing", tlog=tlog, mqtt_url=mqtt_url
+    )
 
 
 # ---------------------------------------------------------------------------- processes

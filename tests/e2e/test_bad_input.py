@@ -23,14 +23,13 @@ from collections import Counter
 
 import aiomqtt
 
-from companion.demo import metrics_from_tlog
+from companion.demo import free_udp_port, metrics_from_tlog
 from companion.link.codec import MavlinkCodec, build_message
 from companion.obstacles.schema import PayloadProblem
 from companion.scenario.models import load_scenario
 from sim_bridge.io.mqtt import DEFAULT_TOPIC
 from tests.e2e.harness import (
     finish_sim_bridge,
-    free_udp_port,
     is_brake,
     read_tlog,
     reaped,

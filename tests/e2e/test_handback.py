@@ -15,11 +15,11 @@ import time
 
 import pytest
 
+from companion.demo import free_udp_port
 from companion.io.udp import UdpLink
 from companion.link.codec import MavlinkCodec, build_message
 from tests.e2e.harness import (
     PX4_OFFBOARD,
-    free_udp_port,
     is_brake,
     read_tlog,
     reaped,

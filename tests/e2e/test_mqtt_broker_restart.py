@@ -18,11 +18,11 @@ from __future__ import annotations
 import asyncio
 import time
 
+from companion.demo import free_udp_port
 from companion.planner.types import ObstacleSet
 from companion.settings import FailsafeConfig
 from sim_bridge.broadcast import MqttFeedConfig
 from tests.e2e.harness import (
-    free_udp_port,
     hspeed,
     read_tlog,
     reaped,

@@ -14,8 +14,8 @@ import asyncio
 import math
 import time
 
+from companion.demo import free_udp_port
 from tests.e2e.harness import (
-    free_udp_port,
     is_brake,
     read_tlog,
     reaped,

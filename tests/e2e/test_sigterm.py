@@ -17,10 +17,10 @@ import time
 
 import pytest
 
+from companion.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,
-    free_udp_port,
     hspeed,
     is_brake,
     read_tlog,

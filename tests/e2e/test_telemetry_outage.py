@@ -19,11 +19,11 @@ import asyncio
 import itertools
 import time
 
+from companion.demo import free_udp_port
 from companion.settings import FailsafeConfig
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,
-    free_udp_port,
     hspeed,
     is_brake,
     read_tlog,

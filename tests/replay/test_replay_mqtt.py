@@ -217,8 +217,8 @@ async def test_broker_outage_flight_replays_exactly(tmp_path: Path, mqtt_broker:
     before a decision, told apart by the record times)."""
     import asyncio
 
+    from companion.demo import free_udp_port
     from tests.e2e.harness import (
-        free_udp_port,
         reaped,
         running_service,
         start_sim_bridge,
