@@ -29,26 +29,15 @@ import struct
 from collections.abc import Callable
 from typing import Any, Final
 
-from companion.link.codec import dialect
+from companion.link.codec import crc16, dialect
 
 __all__ = ["FrameEncoder", "crc16"]
 
 _HEADER: Final = struct.Struct("<BBBBBBBHB")
 _CRC: Final = struct.Struct("<H")
-_x25crc: Final[Any] = dialect.x25crc
-_mcrf4xx: Final[Any] = getattr(dialect, "mcrf4xx", None)  # fastcrc's, when installed
+_crc = crc16  # MAVLink's CRC (companion.link.codec: fastcrc's when installed)
 
 Payload = Callable[[Any], bytes]
-
-
-def crc16(data: bytes) -> int:
-    """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's ``x25crc``; fastcrc's when present)."""
-    if _mcrf4xx is not None:
-        return int(_mcrf4xx(data, 0xFFFF))
-    return int(_x25crc(data).crc)
-
-
-_crc = crc16
 
 
 _CRC_EXTRA: dict[type, bytes] = {}

@@ -90,6 +90,7 @@ __all__ = [
     "TxStats",
     "UnsignedFrame",
     "build_message",
+    "crc16",
     "dialect",
     "frame_length",
     "message_names",
@@ -314,6 +315,16 @@ def _check_u8(name: str, value: object, lowest: int) -> int:
     return value
 
 
+_mcrf4xx: Final[Any] = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's, when installed
+
+
+def crc16(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's ``x25crc``; fastcrc's when present)."""
+    if _mcrf4xx is not None:
+        return int(_mcrf4xx(data, 0xFFFF))
+    return int(mavlink2.x25crc(data).crc)
+
+
 def _first_good_frame(buf: bytearray, start: int, n: int) -> int | None:
     """The first position in ``buf[start:n]`` where a complete frame of a known message
     with a good CRC begins (checked here, without decoding: no side effects), or None."""
@@ -329,9 +340,8 @@ def _first_good_frame(buf: bytearray, start: int, n: int) -> int | None:
                 msg_id = buf[k + 7] | buf[k + 8] << 8 | buf[k + 9] << 16 if v2 else buf[k + 5]
                 cls = mavlink2.mavlink_map.get(msg_id)
                 if cls is not None:
-                    crc = mavlink2.x25crc(bytes(buf[k + 1 : end]))
-                    crc.accumulate(bytes((cls.crc_extra,)))
-                    if crc.crc == buf[end] | buf[end + 1] << 8:
+                    crc = crc16(bytes(buf[k + 1 : end]) + bytes((cls.crc_extra,)))
+                    if crc == buf[end] | buf[end + 1] << 8:
                         return k
         k += 1
     return None

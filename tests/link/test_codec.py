@@ -765,6 +765,9 @@ def test_pymavlink_uses_the_fast_crc() -> None:
     assert ardupilotmega.x25crc is ardupilotmega._x25crc_fast
     # and it computes CRC-16/MCRF4XX: the standard check value of "123456789"
     assert ardupilotmega.x25crc(b"123456789").crc == 0x6F91
+    from companion.link.codec import crc16
+
+    assert crc16(b"123456789") == 0x6F91
 
 
 # -- resynchronisation after a false start byte -------------------------------------------
