@@ -89,7 +89,7 @@ import hashlib
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Final, Literal, Self
+from typing import Any, Final, Literal, Protocol, Self, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -167,6 +167,23 @@ class BroadcastError(ValueError):
 # -- configuration --------------------------------------------------------------------------
 
 
+class _SensorRange(Protocol):
+    min_range_m: float
+    max_range_m: float
+
+
+_R = TypeVar("_R", bound=_SensorRange)
+
+
+def _range_in_order(model: _R) -> _R:
+    """A sensor's range limits: the minimum below the maximum."""
+    if model.min_range_m >= model.max_range_m:
+        raise ValueError(
+            f"min_range_m ({model.min_range_m}) must be below max_range_m ({model.max_range_m})"
+        )
+    return model
+
+
 class SectorScanConfig(StrictModel):
     """OBSTACLE_DISTANCE: a horizontal 360-degree range sensor, 72 sectors of 5 degrees."""
 
@@ -188,13 +205,7 @@ class SectorScanConfig(StrictModel):
     )
     sensor_type: SensorType = "laser"
 
-    @model_validator(mode="after")
-    def _range(self) -> Self:
-        if self.min_range_m >= self.max_range_m:
-            raise ValueError(
-                f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
-            )
-        return self
+    _range = model_validator(mode="after")(_range_in_order)
 
 
 class Obstacle3dConfig(StrictModel):
@@ -219,13 +230,7 @@ class Obstacle3dConfig(StrictModel):
     in_range_only: bool = Field(False, description="skip obstacles beyond max_range_m")
     sensor_type: SensorType = "unknown"
 
-    @model_validator(mode="after")
-    def _range(self) -> Self:
-        if self.min_range_m >= self.max_range_m:
-            raise ValueError(
-                f"min_range_m ({self.min_range_m}) must be below max_range_m ({self.max_range_m})"
-            )
-        return self
+    _range = model_validator(mode="after")(_range_in_order)
 
 
 class AdsbConfig(StrictModel):
