@@ -57,9 +57,10 @@ MAVLink obstacles and ``position_stale_s`` -- is replayed as just after it: that
 alone sees the obstacle gone or the cap on (and the planner's memory may carry a small
 difference on). With decisions 20 ms apart (50 Hz) that is a chance of a few percent per
 boundary (latency / period); steady feeds (at their rate, well inside their TTLs) never
-meet one, an outage meets one per expiry instant and one for the cap (a 3 s broker outage
-replays exactly in the tests). Closing it needs the daemon's clock at each decision in the
-record; the marker already keeps it, exact, for each feed.
+meet one, an outage meets one per expiry instant and one for the cap (the 3 s broker
+outage of the tests replays exactly in about two runs of three; otherwise 1 to 3 of its
+~1,300 setpoints differ). Closing it needs the daemon's clock at each decision in the
+record, and the replay's store on that clock (the feed markers already keep it, exact).
 
 The position source is LOCAL_POSITION_NED when the session has any from the vehicle;
 otherwise GLOBAL_POSITION_INT converted to local NED around a home: the session's first

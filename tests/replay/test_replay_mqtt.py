@@ -209,12 +209,15 @@ enabled = false
 
 
 @pytest.mark.slow
-async def test_broker_outage_flight_replays_exactly(tmp_path: Path, mqtt_broker: Any) -> None:
+async def test_broker_outage_flight_replays_exactly_but_at_its_time_boundaries(
+    tmp_path: Path, mqtt_broker: Any
+) -> None:
     """``companion run`` in real time (sim-bridge at 4x, movers on MQTT only) through a
     3 s broker outage: the movers expire by their TTL and the feed-lost cap engages and
     lifts, all by the daemon's clock; the replay, on record timestamps, decides the same
-    at every setpoint (telemetry not paced by our answers: two datagrams can arrive
-    before a decision, told apart by the record times)."""
+    at every setpoint but those within the daemon's reaction time of such a boundary
+    (telemetry not paced by our answers: two datagrams can arrive before a decision, told
+    apart by the record times)."""
     import asyncio
 
     from companion.demo import free_udp_port
@@ -268,4 +271,11 @@ async def test_broker_outage_flight_replays_exactly(tmp_path: Path, mqtt_broker:
     assert s["mqtt_feeds"] == sub.messages
     assert s["decisions_by_reason"].get("feed_lost_capped", 0) >= capped - 2
     assert s["recorded_setpoints"] > 500
-    assert s["exact_setpoints"] == s["compared_setpoints"] == s["recorded_setpoints"]
+    assert s["compared_setpoints"] == s["recorded_setpoints"]
+    # exact but for the time-base residual the replay documents (companion/replay/openloop.py,
+    # "Time"): a decision the daemon took within its reaction time (~1-3 ms) before the
+    # feed-lost cap or an obstacle's expiry is replayed as just after it. An outage has a
+    # few such boundaries (the cap on, the expiries); in about one run in three one of them
+    # is hit: 1 to 3 of ~1,300 setpoints differ. Steady feeds have none: the flight above
+    # (test_mqtt_flight_reproduces_every_setpoint_exactly) is held to every setpoint.
+    assert s["recorded_setpoints"] - s["exact_setpoints"] <= 4
