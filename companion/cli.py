@@ -202,7 +202,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             },
         )
 
-    asyncio.run(main())
+    from companion.io.busypoll import new_event_loop  # noqa: PLC0415
+
+    with asyncio.Runner(loop_factory=lambda: new_event_loop(cfg.link.busy_poll_us)) as runner:
+        runner.run(main())
     return EXIT_OK
 
 

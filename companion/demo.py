@@ -42,6 +42,9 @@ __all__ = [
 ]
 
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
+#: the demo's companion polls its sockets this long before sleeping (wall us): in lockstep
+#: sim-bridge answers within a frame's work, and a sleeping process costs a wake-up
+DEMO_BUSY_POLL_US = 1000.0
 
 
 def free_udp_port() -> int:
@@ -61,6 +64,7 @@ def write_companion_toml(
     mqtt_enabled: bool | None = None,
     mqtt_topic: str | None = None,
     extra: str = "",
+    busy_poll_us: float = DEMO_BUSY_POLL_US,
 ) -> Path:
     """The demo's companion configuration: it arms and takes off by itself.
 
@@ -71,6 +75,7 @@ def write_companion_toml(
     lines = [
         "[link]",
         f"endpoint = {json.dumps(endpoint)}",
+        f"busy_poll_us = {busy_poll_us:g}",
         "[mission]",
         f"scenario = {json.dumps(str(scenario))}",
         "[engage]",

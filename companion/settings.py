@@ -60,6 +60,13 @@ class LinkConfig(StrictModel):
     signing_key_file: Path | None = Field(
         None, description="32-byte MAVLink 2 signing key (raw or 64 hex digits)"
     )
+    busy_poll_us: float = Field(
+        0.0,
+        ge=0,
+        le=20_000,
+        description="poll the sockets this long before the event loop sleeps, wall us "
+        "(0: never spin; the lockstep demo spins to skip the wake-up cost per frame)",
+    )
 
     @field_validator("endpoint")
     @classmethod

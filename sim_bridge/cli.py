@@ -113,6 +113,7 @@ async def _run(args: argparse.Namespace) -> int:
                     "frames": stats.frames,
                     "sim_s": round(stats.sim_s, 3),
                     "wall_s": round(stats.wall_s, 3),
+                    "lockstep_wait_s": round(stats.lockstep_wait_s, 3),
                     "lockstep_frames": stats.lockstep_frames,
                     "lockstep_timeouts": stats.lockstep_timeouts,
                     "links": stats.session,

@@ -21,8 +21,10 @@ else it acts on (the first HEARTBEAT) goes through the codec.
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
+import time
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -68,12 +70,18 @@ class LockstepClient:
         velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
         record: bool = False,
         timeout_s: float = 5.0,
+        spin_us: float = 1000.0,
     ) -> None:
         if not 0 < rate_hz <= 1000:
             raise ValueError("rate_hz must be in (0, 1000]")
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.bind(("127.0.0.1", port))
-        self._sock.settimeout(timeout_s)
+        if timeout_s <= 0 or spin_us < 0:
+            raise ValueError("timeout_s must be > 0 and spin_us >= 0")
+        # non-blocking: :meth:`_recv` polls it for ``spin_us``, then sleeps in select
+        self._sock.setblocking(False)
+        self._timeout_s = timeout_s
+        self._spin_s = spin_us * 1e-6
         self.port: int = self._sock.getsockname()[1]
         self._codec = MavlinkCodec(system_id=1, component_id=191)
         # what it sends is numbered here (one sequence for the command and the answers)
@@ -137,6 +145,24 @@ class LockstepClient:
         )
         return b"\xfd" + body + _U16.pack(crc16(body + _SP_CRC_EXTRA))
 
+    def _recv(self) -> tuple[bytes, Any] | None:
+        """The next datagram: polled for the spin time (no wake-up of a sleeping process,
+        which costs more than this peer's whole turnaround), then waited for in select
+        until the timeout; None on timeout."""
+        sock = self._sock
+        recv = sock.recvfrom
+        clock = time.perf_counter
+        end = clock() + self._spin_s
+        while True:
+            try:
+                return recv(65535)
+            except BlockingIOError:
+                if clock() >= end:
+                    break
+        if not select.select((sock,), (), (), self._timeout_s)[0]:
+            return None
+        return recv(65535)
+
     def run(self, until_time_boot_ms: int) -> LockstepResult:
         """Serve until a position at or past ``until_time_boot_ms``, or the server is gone."""
         res = LockstepResult(received=self._raw)
@@ -145,10 +171,10 @@ class LockstepClient:
         sock = self._sock
         record = self._record
         while True:
-            try:
-                data, peer = sock.recvfrom(65535)
-            except TimeoutError:
+            got = self._recv()
+            if got is None:
                 break
+            data, peer = got
             if record:
                 self._raw.append(data)
             i, n = 0, len(data)

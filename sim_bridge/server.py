@@ -71,6 +71,19 @@ logger = logging.getLogger(__name__)
 _BLOCK_SLICE_S = 0.02
 
 
+def _spin_recv(sock: socket.socket, spin_s: float) -> tuple[bytes, Any] | None:
+    """A datagram from the non-blocking ``sock`` if one arrives within ``spin_s`` (busy)."""
+    clock = time.perf_counter
+    end = clock() + spin_s
+    recv = sock.recvfrom
+    while True:
+        try:
+            return recv(65535)
+        except BlockingIOError:
+            if clock() >= end:
+                return None
+
+
 class _SimUdpLink(UdpLink):
     """A :class:`UdpLink` that sends frames already encoded (:meth:`SitlSession.outgoing`)
     and whose socket the lockstep loop can also read synchronously.
@@ -99,12 +112,15 @@ class _SimUdpLink(UdpLink):
             sock.close()
         super()._shutdown()
 
-    def pump(self, timeout_s: float) -> int:
+    def pump(self, timeout_s: float, spin_s: float = 0.0) -> int:
         """Take in one datagram, waiting up to ``timeout_s`` (blocking) for it; 0 if none.
 
-        One per call, as the event loop's reader does; the answer is usually there already
-        (the peer ran while this process was sending), so the socket is tried before
-        ``select``.
+        One per call, as the event loop's reader does. For the first ``spin_s`` of the wait
+        the socket is polled without blocking (a busy wait, bounded), and only then does
+        the thread sleep in ``select``: a peer that answers within the spin is heard
+        without the wake-up of a sleeping process, which on a virtual machine costs about
+        as much as a frame of simulation (measured: a loopback ping-pong takes 70 us with
+        blocking reads, 6 us with spinning ones).
         """
         sock = self._pump_sock
         if sock is None:
@@ -113,9 +129,14 @@ class _SimUdpLink(UdpLink):
             try:
                 data, addr = sock.recvfrom(65535)
             except BlockingIOError:
-                if timeout_s <= 0.0 or not select.select((sock,), (), (), timeout_s)[0]:
+                if timeout_s <= 0.0:
                     return 0
-                data, addr = sock.recvfrom(65535)
+                got = _spin_recv(sock, min(spin_s, timeout_s)) if spin_s > 0.0 else None
+                if got is None:
+                    if not select.select((sock,), (), (), timeout_s)[0]:
+                        return 0
+                    got = sock.recvfrom(65535)
+                data, addr = got
         except (BlockingIOError, InterruptedError):
             return 0
         except OSError as exc:
@@ -171,6 +192,13 @@ class ServerConfig(StrictModel):
     lockstep_start_timeout_s: float = Field(
         10.0, gt=0, description="wall time the peer has to answer the first position, s"
     )
+    lockstep_spin_us: float = Field(
+        1000.0,
+        ge=0,
+        le=20_000,
+        description="how long a lockstep wait polls the socket before it sleeps, wall us "
+        "(0: sleep at once; spinning saves the wake-up of a sleeping process per frame)",
+    )
     frame_s: float = Field(0.02, gt=0, le=1.0, description="simulated time per frame, s")
     duration_s: float | None = Field(None, gt=0, description="stop after this, s (sim)")
     mqtt: MqttPublisherConfig | None = Field(
@@ -188,6 +216,7 @@ class ServerStats:
     lockstep_frames: int = 0
     lockstep_timeouts: int = 0
     wall_s: float = 0.0
+    lockstep_wait_s: float = 0.0  # wall time spent waiting for the peer's answers
     sim_s: float = 0.0
     session: dict[str, Any] = field(default_factory=dict)  # per-link counters at the end
     mqtt: dict[str, Any] = field(default_factory=dict)  # publisher counters at the end
@@ -251,13 +280,14 @@ async def serve(
             the MQTT publisher and the other links are served while a peer is slow.
             """
             lock_link = links[0]
+            spin_s = config.lockstep_spin_us * 1e-6
             deadline = time.monotonic() + timeout_s
             take_in()
             while not sess.lockstep_answered:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
-                if lock_link.pump(min(remaining, _BLOCK_SLICE_S)):
+                if lock_link.pump(min(remaining, _BLOCK_SLICE_S), spin_s):
                     for msg in lock_link.drain():  # only it has been read since take_in
                         sess.receive_message(0, msg)
                 else:
@@ -297,7 +327,10 @@ async def serve(
                             config.lockstep_start_timeout_s if first else config.lockstep_timeout_s
                         )
                         first = False
-                        if not await wait_answer(limit):
+                        w0 = time.perf_counter()
+                        answered = await wait_answer(limit)
+                        stats.lockstep_wait_s += time.perf_counter() - w0
+                        if not answered:
                             if stop.is_set():
                                 break
                             stats.lockstep_timeouts += 1

@@ -216,10 +216,15 @@ def test_garbage_datagrams_are_counted_and_dropped(px4_server):
     assert 4 <= n <= 6, (n, time.monotonic() - t0)
 
 
-def _lockstep_run(seconds: float) -> tuple[list[bytes], dict]:
-    client = LockstepClient(rate_hz=50, velocity_ned_mps=(0.0, 0.0, 0.0), record=True)
+def _lockstep_run(seconds: float, spin_us: float = 1000.0) -> tuple[list[bytes], dict]:
+    client = LockstepClient(
+        rate_hz=50, velocity_ned_mps=(0.0, 0.0, 0.0), record=True, spin_us=spin_us
+    )
     cfg = ServerConfig(
-        endpoints=[f"udpout:127.0.0.1:{client.port}"], lockstep=True, duration_s=seconds
+        endpoints=[f"udpout:127.0.0.1:{client.port}"],
+        lockstep=True,
+        duration_s=seconds,
+        lockstep_spin_us=spin_us,
     )
     stop = threading.Event()
     out: dict = {}
@@ -231,9 +236,13 @@ def _lockstep_run(seconds: float) -> tuple[list[bytes], dict]:
 
 
 def test_lockstep_gives_bit_identical_telemetry():
+    # the second run sleeps in every wait where the first polls (busy waits): how the
+    # answer is waited for changes nothing the simulation does
     a, out_a = _lockstep_run(6.0)
-    b, _out_b = _lockstep_run(6.0)
+    b, out_b = _lockstep_run(6.0, spin_us=0.0)
     assert out_a["stats"].lockstep_timeouts == 0
+    assert 0.0 < out_a["stats"].lockstep_wait_s < out_a["stats"].wall_s
+    assert 0.0 < out_b["stats"].lockstep_wait_s < out_b["stats"].wall_s
     # every frame after the first position (which goes out in the first frame) in lockstep
     assert out_a["stats"].lockstep_frames == out_a["stats"].frames - 1 > 0
     assert len(a) >= 290  # one datagram per 20 ms frame, several frames in each
