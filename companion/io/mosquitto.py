@@ -87,6 +87,9 @@ class MosquittoBroker:
             f"listener {self.port} {HOST}\n"
             "allow_anonymous true\n"
             "persistence false\n"
+            # small messages go out at once (Nagle's algorithm would hold each one until
+            # the previous is acknowledged): the obstacle feed is latency-bound
+            "set_tcp_nodelay true\n"
             "log_dest stdout\n"
             "log_type error\nlog_type warning\nlog_type notice\nlog_type information\n"
             "connection_messages true\n"

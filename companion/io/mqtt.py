@@ -71,7 +71,12 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 
 from companion.config import StrictModel
 from companion.errors import CompanionError
-from companion.io.mqtt_client import enter_client, leave_client
+from companion.io.mqtt_client import (
+    TCP_NODELAY_OPTIONS,
+    enter_client,
+    leave_client,
+    quick_ack,
+)
 from companion.obstacles.schema import PayloadError, PayloadProblem, decode_payload
 from companion.obstacles.store import ObstacleStore
 from sim_bridge.io.mqtt import DEFAULT_TOPIC, BrokerUrl, backoff_delays, parse_broker_url
@@ -340,6 +345,7 @@ class MqttObstacleSubscriber:
             keepalive=cfg.keepalive_s,
             timeout=cfg.connect_timeout_s,
             tls_context=self._tls,
+            socket_options=TCP_NODELAY_OPTIONS,
             max_queued_incoming_messages=cfg.max_queued_messages,
             logger=logger,
         )
@@ -354,7 +360,9 @@ class MqttObstacleSubscriber:
             raise aiomqtt.MqttError(f"subscription to {cfg.topic!r} refused ({codes})")
         self.stats.subscriptions += 1
         self._notify()
+        ack = quick_ack(client)
         async for message in client.messages:
+            ack()
             payload = message.payload
             raw = payload if isinstance(payload, bytes | bytearray) else str(payload).encode()
             self.handle_payload(store, bytes(raw), clock())

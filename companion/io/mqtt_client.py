@@ -11,10 +11,50 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
+from collections.abc import Callable
+from typing import Final
 
 import aiomqtt
 
-__all__ = ["abandon_client", "enter_client", "leave_client"]
+__all__ = [
+    "TCP_NODELAY_OPTIONS",
+    "abandon_client",
+    "enter_client",
+    "leave_client",
+    "quick_ack",
+]
+
+#: socket options for every MQTT client here (aiomqtt's ``socket_options``): without
+#: TCP_NODELAY, Nagle's algorithm holds each small publish until the previous one is
+#: acknowledged, and with QoS 0 the broker has nothing to send back, so the ACK waits for
+#: the delayed-ACK timer (40 ms on Linux): obstacle payloads arrived up to that late
+TCP_NODELAY_OPTIONS: Final = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
+
+
+def quick_ack(client: aiomqtt.Client) -> Callable[[], None]:
+    """A function that asks the kernel to acknowledge what ``client`` receives at once.
+
+    The same stall in the other direction: a broker that does not set TCP_NODELAY on its
+    own sockets (Mosquitto's ``set_tcp_nodelay`` is off by default) holds each small
+    message for the subscriber until the previous one is acknowledged, and a subscriber
+    with nothing to send acknowledges on the delayed-ACK timer. Linux's TCP_QUICKACK makes
+    the next acknowledgements immediate; it is not permanent, so the subscriber calls this
+    after every message (one setsockopt). A no-op where the option or the socket is not
+    there (another OS, a WebSocket transport).
+    """
+    option = getattr(socket, "TCP_QUICKACK", None)
+    paho = getattr(client, "_client", None)  # aiomqtt's paho client (no public accessor)
+    sock = paho.socket() if paho is not None else None
+    if option is None or not isinstance(sock, socket.socket):
+        return lambda: None
+
+    def arm() -> None:
+        with contextlib.suppress(OSError):  # closed under us: the reader will notice
+            sock.setsockopt(socket.IPPROTO_TCP, option, 1)
+
+    arm()
+    return arm
 
 
 async def enter_client(client: aiomqtt.Client) -> None:

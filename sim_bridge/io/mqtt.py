@@ -74,7 +74,7 @@ import aiomqtt
 from pydantic import Field, SecretStr, field_validator, model_validator
 
 from companion.config import StrictModel
-from companion.io.mqtt_client import enter_client, leave_client
+from companion.io.mqtt_client import TCP_NODELAY_OPTIONS, enter_client, leave_client
 
 __all__ = [
     "DEFAULT_TOPIC",
@@ -397,6 +397,7 @@ class MqttPublisher:
             keepalive=cfg.keepalive_s,
             timeout=cfg.connect_timeout_s,
             tls_context=self._tls,
+            socket_options=TCP_NODELAY_OPTIONS,
             logger=logger,
         )
 

@@ -144,7 +144,7 @@ async def test_garbage_and_malformed_payloads_are_counted_and_the_flight_is_unaf
                 for d in batch:
                     s.sendto(d, ("127.0.0.1", port))
                 sent_udp.update(kinds)
-                await asyncio.sleep(0.05)
+                await asyncio.sleep(0.01)  # a lockstep flight takes only seconds
 
     async def mqtt_noise() -> None:
         small = [(k, p) for k, p in BAD_PAYLOADS if k is not PayloadProblem.TOO_LARGE]

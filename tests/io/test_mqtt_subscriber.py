@@ -276,3 +276,33 @@ async def test_tls_with_the_ca_file(mqtt_tls_broker: MosquittoBroker) -> None:
             await c.publish(TOPIC, feed(0), qos=1)
         await wait(sub, lambda s: s.valid >= 1)
         assert store.snapshot(clock()).ids == ("a", "b")
+
+
+async def test_both_mqtt_edges_send_small_messages_at_once(mqtt_broker: MosquittoBroker) -> None:
+    """Nagle's algorithm with QoS 0 held each small payload until the delayed-ACK timer
+    (40 ms; up to 1.3 s of simulated time in the lockstep demo): the publisher's and the
+    subscriber's sockets set TCP_NODELAY, and the subscriber re-arms TCP_QUICKACK, so a
+    broker that leaves Nagle on for its own sockets is acknowledged at once too."""
+    import socket
+
+    from companion.io.mqtt_client import quick_ack
+    from sim_bridge.io.mqtt import MqttPublisher, MqttPublisherConfig
+
+    clients = [
+        subscriber(mqtt_broker.url)._new_client(),
+        MqttPublisher(config=MqttPublisherConfig(url=mqtt_broker.url))._new_client(),
+    ]
+    for client in clients:
+        async with client:
+            sock = client._client.socket()
+            assert isinstance(sock, socket.socket)
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 0)
+            arm = quick_ack(client)  # arms once at once, then on every call
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK) == 1
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK, 0)
+            arm()
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_QUICKACK) == 1
+    # not connected: nothing to arm, and calling it is harmless
+    idle = quick_ack(subscriber(mqtt_broker.url)._new_client())
+    idle()
