@@ -64,12 +64,13 @@ def write_companion_toml(
     mqtt_enabled: bool | None = None,
     mqtt_topic: str | None = None,
     extra: str = "",
-    busy_poll_us: float = DEMO_BUSY_POLL_US,
+    busy_poll_us: float = 0.0,
 ) -> Path:
     """The demo's companion configuration: it arms and takes off by itself.
 
     ``mqtt_enabled`` defaults to whether ``mqtt_url`` is given; ``extra`` is appended
     verbatim (more TOML sections). Strings are written as TOML basic strings.
+    ``busy_poll_us``: ``link.busy_poll_us`` (:data:`DEMO_BUSY_POLL_US` for lockstep).
     """
     enabled = mqtt_url is not None if mqtt_enabled is None else mqtt_enabled
     lines = [
@@ -206,6 +207,7 @@ def run_demo(
         tlog=tlog,
         mqtt_url=mqtt_url,
         mqtt_enabled=use_mqtt,
+        busy_poll_us=DEMO_BUSY_POLL_US,
     )
     t0 = time.perf_counter()
     with (out_dir / "companion.log").open("wb") as clog:

@@ -67,6 +67,7 @@ from companion.io.tlog import LINK_RECEIVED, LINK_SENT, TlogWriter
 from companion.link.clock import VehicleClock
 from companion.link.codec import MavlinkCodec, build_message, signing_timestamp_from_unix
 from companion.link.engage import Engagement
+from companion.link.framing import FrameEncoder
 from companion.link.vehicle import Part
 from companion.obstacles.feed_record import TUNNEL_PROTOTYPE, FeedRecorder
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
@@ -76,7 +77,6 @@ from companion.planner.types import ObstacleSet
 from companion.scenario.models import load_scenario
 from companion.settings import CompanionConfig
 from companion.sim.runner import build_planner
-from sim_bridge.wire import FrameEncoder
 
 __all__ = ["CompanionService", "ServiceStats"]
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any, Final
 
 from companion.link.codec import MavlinkCodec, dialect
-from sim_bridge.wire import crc16
+from companion.link.framing import crc16
 
 __all__ = ["LockstepClient", "LockstepResult"]
 

@@ -8,7 +8,7 @@ quadrotor, the wind and the scenario's moving obstacles. It speaks bytes:
 ``receive(link, datagram)`` decodes with that link's codec (bad frames are counted per
 link and dropped) and hands the messages to the autopilot; ``advance(t_s)`` moves
 simulated time; ``outgoing()`` encodes what the autopilot queued into ``(link, frame)``
-pairs (unsigned links by :class:`~sim_bridge.wire.FrameEncoder`, pymavlink's bytes at a
+pairs (unsigned links by :class:`~companion.link.framing.FrameEncoder`, pymavlink's bytes at a
 fraction of the cost, each message packed once however many links it goes to; signed
 links by their codec, which owns the signing state). Frames for a link come from
 ``outgoing()`` only: it numbers them. The world's broadcasts go out from their sensors'
@@ -38,6 +38,7 @@ from pydantic import Field
 
 from companion.config import StrictModel
 from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
+from companion.link.framing import FrameEncoder
 from companion.scenario.models import BouncingMotion, Scenario
 from companion.scenario.world import World
 from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
@@ -46,7 +47,6 @@ from sim_bridge.autopilot.px4 import Px4Personality
 from sim_bridge.broadcast import BroadcastConfig, ObstacleBroadcaster
 from sim_bridge.vehicle.quadrotor import QuadrotorPlant
 from sim_bridge.wind import build_wind
-from sim_bridge.wire import FrameEncoder
 
 __all__ = ["LinkCounters", "PersonalityName", "SessionConfig", "SitlSession"]
 

@@ -63,6 +63,7 @@ imported; if it is set, CRC checks are skipped for the whole process. Do not set
 
 from __future__ import annotations
 
+import contextlib
 import re
 import struct
 from collections.abc import Callable, Mapping, Sequence
@@ -73,6 +74,7 @@ from typing import Any, Final, NamedTuple, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from companion.errors import CompanionError
+from companion.link.framing import FrameEncoder, crc16
 
 __all__ = [
     "DEFAULT_UNSIGNED_ALLOWED",
@@ -315,16 +317,6 @@ def _check_u8(name: str, value: object, lowest: int) -> int:
     return value
 
 
-_mcrf4xx: Final[Any] = getattr(mavlink2, "mcrf4xx", None)  # fastcrc's, when installed
-
-
-def crc16(data: bytes) -> int:
-    """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's ``x25crc``; fastcrc's when present)."""
-    if _mcrf4xx is not None:
-        return int(_mcrf4xx(data, 0xFFFF))
-    return int(mavlink2.x25crc(data).crc)
-
-
 def _first_good_frame(buf: bytearray, start: int, n: int) -> int | None:
     """The first position in ``buf[start:n]`` where a complete frame of a known message
     with a good CRC begins (checked here, without decoding: no side effects), or None."""
@@ -398,6 +390,9 @@ class MavlinkCodec:
         self._accept_unsigned = accept_unsigned or _default_accept_unsigned
         self._mav: Any = mavlink2.MAVLink(None, system_id, component_id)
         self._signing = signing_key is not None
+        # unsigned frames: pymavlink's bytes from the fast encoder (the signing state is
+        # pymavlink's own, so signed ones keep its packing)
+        self._enc = FrameEncoder(system_id=system_id, component_id=component_id)
         if signing_key is not None:
             signing = self._mav.signing
             signing.secret_key = signing_key
@@ -660,12 +655,20 @@ class MavlinkCodec:
         if msg.get_msgId() < 0:
             raise LocalProtocolError(f"cannot send a {msg.get_type()} pseudo-message")
         mav = self._mav
+        data: bytes | None = None
         if self._signing:
             self._refresh_signing_time()
-        try:
-            data: bytes = msg.pack(mav)
-        except (struct.error, TypeError, ValueError, AttributeError) as exc:
-            raise LocalProtocolError(f"cannot encode {msg.get_type()}: {exc}") from None
+        else:
+            enc = self._enc
+            enc.seq = mav.seq
+            # a value the message's format refuses is left to pymavlink, for its error
+            with contextlib.suppress(struct.error, TypeError, ValueError, AttributeError):
+                data = enc.frame(msg, enc.payload(msg))
+        if data is None:
+            try:
+                data = msg.pack(mav)
+            except (struct.error, TypeError, ValueError, AttributeError) as exc:
+                raise LocalProtocolError(f"cannot encode {msg.get_type()}: {exc}") from None
         mav.seq = (mav.seq + 1) & 0xFF
         self.tx_stats.messages += 1
         self.tx_stats.bytes_out += len(data)

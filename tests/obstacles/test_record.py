@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from companion.io.tlog import iter_tlog
 from companion.link.codec import MavlinkCodec, build_message, dialect
+from companion.link.framing import FrameEncoder
 from companion.obstacles.feed_record import (
     DATA_BYTES_PER_FRAME,
     FEED_DATA,
@@ -28,7 +29,6 @@ from companion.obstacles.feed_record import (
 from companion.obstacles.record import ObstacleRecorder, ObstacleRecordReader
 from companion.obstacles.schema import MAX_PAYLOAD_BYTES, decode_payload
 from companion.planner.types import ObstacleSet
-from sim_bridge.wire import FrameEncoder
 
 
 def oset(ids: list[str], xs: list[float] | None = None) -> ObstacleSet:

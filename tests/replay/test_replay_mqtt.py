@@ -108,7 +108,7 @@ def test_damaged_feed_records_are_counted_and_replay_goes_on(
     """One data frame with a bad CRC (feed 10), one lost (feed 20), one whose bytes changed
     under a valid frame (feed 30, framed again), a marker of an unknown version, and the
     log cut in the middle of a record: counted, skipped, the rest replayed."""
-    from sim_bridge.wire import FrameEncoder
+    from companion.link.framing import FrameEncoder
 
     enc = FrameEncoder(system_id=1, component_id=155)
     marks: dict[int, int] = {}  # feed number -> marker count seen

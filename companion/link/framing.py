@@ -1,4 +1,5 @@
-"""MAVLink 2 framing for sim-bridge's telemetry: pymavlink's bytes, without its per-call cost.
+"""MAVLink 2 framing: pymavlink's bytes, without its per-call cost (sim-bridge's telemetry,
+the companion's codec on unsigned links, the recorder's frames).
 
 Theory of operation
 -------------------
@@ -14,8 +15,8 @@ CRC-16/MCRF4XX over header and payload plus the message's CRC-extra (pymavlink's
 ``x25crc``). One encoder is one sender: it numbers its frames ``0, 1, ... 255, 0``.
 
 Unsigned frames only: a signed link keeps pymavlink's packing (the codec), which owns the
-signing state. The output is pymavlink's byte for byte; the tests hold every message sim-bridge
-sends to that, and a class whose first message does not match is packed by pymavlink for
+signing state. The output is pymavlink's byte for byte; the tests hold every message of the
+dialect to that, and a class whose first message does not match is packed by pymavlink for
 good (a safety net for a future pymavlink, never expected to trigger).
 
 :meth:`FrameEncoder.payload` is split from :meth:`FrameEncoder.frame` so that a message sent
@@ -29,13 +30,23 @@ import struct
 from collections.abc import Callable
 from typing import Any, Final
 
-from companion.link.codec import crc16, dialect
+from pymavlink.dialects.v20 import ardupilotmega as dialect
 
 __all__ = ["FrameEncoder", "crc16"]
 
+_mcrf4xx: Final[Any] = getattr(dialect, "mcrf4xx", None)  # fastcrc's, when installed
+
+
+def crc16(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data`` (pymavlink's ``x25crc``; fastcrc's when present)."""
+    if _mcrf4xx is not None:
+        return int(_mcrf4xx(data, 0xFFFF))
+    return int(dialect.x25crc(data).crc)
+
+
 _HEADER: Final = struct.Struct("<BBBBBBBHB")
 _CRC: Final = struct.Struct("<H")
-_crc = crc16  # MAVLink's CRC (companion.link.codec: fastcrc's when installed)
+_crc = crc16
 
 Payload = Callable[[Any], bytes]
 

@@ -6,9 +6,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion.link import framing as wire
 from companion.link.codec import MavlinkCodec, dialect
-from sim_bridge import wire
-from sim_bridge.wire import FrameEncoder
+from companion.link.framing import FrameEncoder
 
 _INT_RANGE = {
     "int8_t": (-128, 127),
@@ -104,3 +104,40 @@ def test_a_class_that_does_not_match_is_packed_by_pymavlink(monkeypatch):
 def test_bad_ids_are_refused():
     with pytest.raises(ValueError, match="bad ids"):
         FrameEncoder(system_id=0, component_id=1)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.data())
+def test_the_unsigned_codec_sends_pymavlinks_bytes(data):
+    """MavlinkCodec.send on an unsigned link: the fast encoder, numbered by the codec's own
+    sequence, pymavlink's bytes (signed links keep pymavlink's packing: test_codec)."""
+    cls = data.draw(st.sampled_from(CLASSES))
+    msgs = [
+        _message(
+            cls,
+            lambda lo, hi: data.draw(st.integers(lo, hi)),
+            lambda: data.draw(st.floats(width=32, allow_nan=False)),
+        )
+        for _ in range(2)
+    ]
+    codec = MavlinkCodec(system_id=7, component_id=191)
+    start = data.draw(st.integers(0, 255))
+    codec._mav.seq = start
+    for k, msg in enumerate(msgs):
+        assert codec.send(msg) == _reference(msg, (start + k) & 0xFF, 7, 191)
+    assert codec._mav.seq == (start + 2) & 0xFF
+
+
+def test_a_value_out_of_range_is_refused_by_the_codec_as_before():
+    from companion.link.codec import LocalProtocolError, build_message
+
+    codec = MavlinkCodec(system_id=1, component_id=191)
+    good = build_message("NAMED_VALUE_FLOAT", time_boot_ms=1, name=b"FPID_KA", value=1.0)
+    bad = build_message("NAMED_VALUE_FLOAT", time_boot_ms=-1, name=b"FPID_KA", value=1.0)
+    first = codec.send(good)
+    with pytest.raises(LocalProtocolError, match="cannot encode NAMED_VALUE_FLOAT"):
+        codec.send(bad)
+    # the refusal numbered nothing, and the class keeps the fast path
+    assert codec.send(good) == _reference(good, 1, 1, 191)
+    assert first == _reference(good, 0, 1, 191)
+    assert codec._enc._packers[type(good)] is not None
