@@ -45,6 +45,8 @@ _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 #: the demo's companion polls its sockets this long before sleeping (wall us): in lockstep
 #: sim-bridge answers within a frame's work, and a sleeping process costs a wake-up
 DEMO_BUSY_POLL_US = 1000.0
+#: sim-bridge computes the next frame while the companion plans (sim_bridge.server)
+DEMO_LOCKSTEP_DEPTH = 1
 
 
 def free_udp_port() -> int:
@@ -232,6 +234,8 @@ def run_demo(
                 "--personality",
                 personality,
                 "--lockstep",
+                "--lockstep-depth",
+                str(DEMO_LOCKSTEP_DEPTH),
                 "--duration",
                 str(sc.duration_s if duration_s is None else duration_s),
                 "--endpoint",

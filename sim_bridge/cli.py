@@ -43,6 +43,14 @@ def _parser() -> argparse.ArgumentParser:
     pacing.add_argument(
         "--lockstep", action="store_true", help="advance only as fast as the companion answers"
     )
+    ap.add_argument(
+        "--lockstep-depth",
+        type=int,
+        metavar="N",
+        help="with --lockstep: positions the companion may have in flight (1, the default: "
+        "each frame waits for the answer to the last position; 2: the next frame is computed "
+        "while the companion plans, with its previous answer)",
+    )
     ap.add_argument("--duration", type=float, metavar="S", help="stop after S simulated s")
     ap.add_argument("--mqtt", metavar="URL", help="publish the obstacles on this MQTT broker")
     ap.add_argument("--signing-key", type=Path, metavar="FILE", help="32-byte key, hex or raw")
@@ -67,6 +75,8 @@ def _config(args: argparse.Namespace) -> Any:
         data["lockstep"] = False
     if args.lockstep:
         data["lockstep"] = True
+    if args.lockstep_depth is not None:
+        data["lockstep_depth"] = args.lockstep_depth
     if args.duration is not None:
         data["duration_s"] = args.duration
     if args.personality:

@@ -48,6 +48,7 @@ import logging
 import select
 import socket
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -60,7 +61,7 @@ from companion.io.udp import UdpLink
 from companion.link.endpoints import Endpoint
 from companion.scenario.models import Scenario
 from sim_bridge.io.mqtt import MqttPublisher, MqttPublisherConfig
-from sim_bridge.session import SessionConfig, SitlSession
+from sim_bridge.session import MAX_LOCKSTEP_DEPTH, SessionConfig, SitlSession
 
 __all__ = ["ServerConfig", "ServerStats", "serve"]
 
@@ -192,6 +193,14 @@ class ServerConfig(StrictModel):
     lockstep_start_timeout_s: float = Field(
         10.0, gt=0, description="wall time the peer has to answer the first position, s"
     )
+    lockstep_depth: int = Field(
+        1,
+        ge=1,
+        le=MAX_LOCKSTEP_DEPTH,
+        description="positions the peer may have in flight: 1 waits for the answer to each "
+        "position before the next frame; 2 computes the next frame while the peer plans, "
+        "with the answer it gave one position earlier (one frame more of link delay)",
+    )
     lockstep_spin_us: float = Field(
         1000.0,
         ge=0,
@@ -251,6 +260,7 @@ async def serve(
         session_cfg,
         n_links=len(endpoints),
         lockstep_link=0,
+        lockstep_depth=config.lockstep_depth,
         signing_clock=time.time,  # signing timestamps are compared with the peers' clocks
     )
     stop = stop or asyncio.Event()
@@ -266,9 +276,26 @@ async def serve(
         if on_ready is not None:
             on_ready([lk.local_address for lk in links])
 
+        held: deque[Any] = deque()  # the lockstep link's messages after the awaited answer
+
+        def take_lockstep(msgs: list[Any]) -> None:
+            """The lockstep link's messages, in order, up to the one that answers what the
+            next frame waits for; later ones wait for the frame after (see the notes)."""
+            held.extend(msgs)
+            if sess.lockstep_engaged and sess.lockstep_has_position:
+                while held and not sess.lockstep_answered:
+                    sess.receive_message(0, held.popleft())
+            else:  # pacing by the clock (no position out yet, or the peer fell silent)
+                while held:
+                    sess.receive_message(0, held.popleft())
+
         def take_in() -> None:
-            """Everything the links have queued goes into the simulation, in arrival order."""
+            """What the links have queued goes into the simulation, in arrival order (the
+            lockstep link's up to the awaited answer)."""
             for i, link in enumerate(links):
+                if i == 0:
+                    take_lockstep(link.drain())
+                    continue
                 for msg in link.drain():
                     sess.receive_message(i, msg)
 
@@ -288,8 +315,7 @@ async def serve(
                 if remaining <= 0:
                     return False
                 if lock_link.pump(min(remaining, _BLOCK_SLICE_S), spin_s):
-                    for msg in lock_link.drain():  # only it has been read since take_in
-                        sess.receive_message(0, msg)
+                    take_lockstep(lock_link.drain())  # only it has been read since take_in
                 else:
                     await asyncio.sleep(0)
                     if stop.is_set():

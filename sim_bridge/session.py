@@ -30,6 +30,7 @@ lockstep link, and :attr:`lockstep_answered` tells whether a message carrying a
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -53,6 +54,8 @@ __all__ = ["LinkCounters", "PersonalityName", "SessionConfig", "SitlSession"]
 PersonalityName = Literal["px4", "ardupilot"]
 
 MSG_LOCAL_POSITION_NED = 32
+#: the most positions a lockstep peer may have in flight (``lockstep_depth``)
+MAX_LOCKSTEP_DEPTH = 4
 #: 2015-01-01T00:00:00Z, the MAVLink signing epoch, as a Unix time
 _SIGNING_EPOCH_UNIX = 1420070400.0
 
@@ -101,9 +104,20 @@ def _personality(name: PersonalityName) -> Callable[[Autopilot], Personality]:
 @dataclass(slots=True)
 class _Lockstep:
     link: int | None = None
-    sent_ms: int = -1  # time_boot_ms of the last LOCAL_POSITION_NED sent on the link
+    depth: int = 1  # positions in flight: the one ``depth - 1`` before the last must be answered
+    sent: deque[int] = field(default_factory=deque)  # time_boot_ms of the last ``depth`` sent
     answered_ms: int = -1  # largest time_boot_ms of a setpoint received on it
     engaged: bool = False  # a stamped setpoint has arrived at least once
+
+    @property
+    def sent_ms(self) -> int:
+        """time_boot_ms of the last LOCAL_POSITION_NED sent on the link (-1: none yet)."""
+        return self.sent[-1] if self.sent else -1
+
+    @property
+    def required_ms(self) -> int:
+        """The stamp that must be answered before the next frame (-1: none yet)."""
+        return self.sent[0] if len(self.sent) == self.depth else -1
 
 
 @dataclass(slots=True)
@@ -124,6 +138,7 @@ class SitlSession:
         *,
         n_links: int,
         lockstep_link: int | None = None,
+        lockstep_depth: int = 1,
         extra_telemetry: ExtraTelemetry | None = None,
         signing_clock: Callable[[], float] | None = None,
     ) -> None:
@@ -166,7 +181,9 @@ class SitlSession:
             if self._key is not None:  # the autopilot signs with its link's own codec
                 self._links.signers[i, config.sitl.component_id] = codec
             self.autopilot.link(i)  # every configured link streams telemetry from boot
-        self._lock = _Lockstep(link=lockstep_link)
+        if not 1 <= lockstep_depth <= MAX_LOCKSTEP_DEPTH:
+            raise ValueError(f"lockstep_depth must be in 1..{MAX_LOCKSTEP_DEPTH}")
+        self._lock = _Lockstep(link=lockstep_link, depth=lockstep_depth)
 
     # ------------------------------------------------------------------ API
     @property
@@ -204,10 +221,11 @@ class SitlSession:
         """A message already decoded by this link's codec (the transport's inbox)."""
         if link == self._lock.link:
             stamp = getattr(msg, "time_boot_ms", None)
+            lock = self._lock
             if isinstance(stamp, int) and stamp <= self.autopilot.time_boot_ms:
-                self._lock.answered_ms = max(self._lock.answered_ms, stamp)
-                if stamp >= self._lock.sent_ms >= 0:
-                    self._lock.engaged = True
+                lock.answered_ms = max(lock.answered_ms, stamp)
+                if lock.sent and stamp >= lock.sent[0]:
+                    lock.engaged = True
         self.autopilot.receive(link, msg)
 
     def advance(self, t_s: float) -> None:
@@ -242,7 +260,9 @@ class SitlSession:
             out.append((link, msg))
             self._links.counters[link].frames_out += 1
             if link == lock.link and msg.get_msgId() == MSG_LOCAL_POSITION_NED:
-                lock.sent_ms = int(msg.time_boot_ms)
+                lock.sent.append(int(msg.time_boot_ms))
+                if len(lock.sent) > lock.depth:
+                    lock.sent.popleft()
         return out
 
     def take_payloads(self) -> list[bytes]:
@@ -298,10 +318,16 @@ class SitlSession:
         self._lock.engaged = False
 
     @property
+    def lockstep_depth(self) -> int:
+        return self._lock.depth
+
+    @property
     def lockstep_answered(self) -> bool:
-        """The last position sent on the lockstep link has been answered (or none was sent)."""
+        """The next frame may be computed: the position sent ``depth - 1`` positions before
+        the last one on the lockstep link has been answered (or there is none yet)."""
         lock = self._lock
-        return lock.sent_ms < 0 or lock.answered_ms >= lock.sent_ms
+        required = lock.required_ms
+        return required < 0 or lock.answered_ms >= required
 
     def _sender_codec(self, link: int, component_id: int) -> MavlinkCodec:
         key = self._key

@@ -74,7 +74,7 @@ from typing import Any, Final, NamedTuple, Protocol
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from companion.errors import CompanionError
-from companion.link.framing import FrameEncoder, crc16
+from companion.link.framing import FrameEncoder, crc16, decode_unsigned
 
 __all__ = [
     "DEFAULT_UNSIGNED_ALLOWED",
@@ -557,7 +557,10 @@ class MavlinkCodec:
                 restore = (key, signing.stream_timestamps.get(key))
             self._policy_frame = frame
         try:
-            msg: MavMessage = mav.decode(frame)
+            # unsigned frames on an unsigned link: the fast decoder (pymavlink's object), or
+            # pymavlink's own decode for whatever it leaves (and for every error)
+            fast = None if self._signing else decode_unsigned(frame)
+            msg: MavMessage = fast if fast is not None else mav.decode(frame)
         except mavlink2.MAVError as exc:
             self._policy_frame = None
             if self._policy_error is not None:

@@ -32,7 +32,7 @@ from typing import Any, Final
 
 from pymavlink.dialects.v20 import ardupilotmega as dialect
 
-__all__ = ["FrameEncoder", "crc16"]
+__all__ = ["FrameEncoder", "crc16", "decode_unsigned"]
 
 _mcrf4xx: Final[Any] = getattr(dialect, "mcrf4xx", None)  # fastcrc's, when installed
 
@@ -160,3 +160,109 @@ class FrameEncoder:
                 packer = None
         self._packers[cls] = packer
         return packer
+
+
+# -- decoding --------------------------------------------------------------------------------
+#
+# pymavlink's ``MAVLink.decode`` spends most of its time around the message, not in it: a
+# struct for the header, a CRC object, slicing, and for messages with arrays a loop that
+# sums the lengths of the fields before each one. :func:`decode_unsigned` does the same
+# steps with what can be computed once per class computed once, and builds the message
+# with the class's own constructor, so the object is the one pymavlink would give (every
+# attribute, the header, ``_msgbuf``, ``_payload``, ``_crc``): the tests compare them
+# attribute by attribute for every message of the dialect. Anything it does not handle
+# (a signed frame, an unknown id, a bad CRC, a payload the format refuses) it leaves to
+# pymavlink, which then gives its own result or error.
+
+
+class _Plan:
+    """What decoding one message class needs, computed once."""
+
+    __slots__ = ("arrays", "cls", "crc_extra", "order", "size", "strings", "unpack")
+
+    def __init__(self, cls: Any) -> None:
+        self.cls = cls
+        self.crc_extra = bytes((cls.crc_extra,))
+        self.size = cls.unpacker.size
+        self.unpack = cls.unpacker.unpack
+        lengths = cls.lengths
+        # pymavlink: fields in wire order are flattened (arrays expanded, except char
+        # arrays, which struct gives as one bytes); the constructor takes them in
+        # declaration order (``orders``)
+        starts = [sum(lengths[:o]) for o in range(len(lengths))]
+        self.order = tuple(cls.orders)
+        flat = sum(lengths) == len(lengths)
+        # (start, length) for each constructor argument when some field is an array
+        self.arrays: tuple[tuple[int, int], ...] | None = (
+            None if flat else tuple((starts[o], lengths[o]) for o in cls.orders)
+        )
+        # the arguments struct gives as bytes (pymavlink strips their trailing NULs)
+        probe = cls.unpacker.unpack(bytes(self.size))
+        firsts = [starts[o] for o in cls.orders]
+        self.strings = tuple(i for i, k in enumerate(firsts) if isinstance(probe[k], bytes))
+
+
+_PLANS: dict[int, _Plan | None] = {}
+_HEADER_CLS: Final[Any] = dialect.MAVLink_header
+_MAP: Final[dict[int, Any]] = dialect.mavlink_map
+
+
+def _plan(msg_id: int) -> _Plan | None:
+    plan = _PLANS.get(msg_id)
+    if plan is None and msg_id not in _PLANS:
+        cls = _MAP.get(msg_id)
+        plan = _PLANS[msg_id] = _Plan(cls) if cls is not None else None
+    return plan
+
+
+def decode_unsigned(frame: bytearray) -> Any | None:
+    """The message in one complete unsigned MAVLink 1 or 2 ``frame`` (pymavlink's object),
+    or None when pymavlink must decode it (see the notes above)."""
+    if frame[0] == 0xFD:
+        if frame[2]:  # signed (or an incompatibility flag): pymavlink's
+            return None
+        mlen, seq, src_sys, src_comp = frame[1], frame[4], frame[5], frame[6]
+        msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+        compat, head = frame[3], 10
+    else:
+        mlen, seq, src_sys, src_comp, msg_id = frame[1], frame[2], frame[3], frame[4], frame[5]
+        compat, head = 0, 6
+    end = head + mlen
+    if len(frame) != end + 2:
+        return None
+    plan = _PLANS[msg_id] if msg_id in _PLANS else _plan(msg_id)
+    if plan is None:
+        return None
+    crc = frame[end] | frame[end + 1] << 8
+    if _crc(bytes(frame[1:end]) + plan.crc_extra) != crc:
+        return None
+    size = plan.size
+    payload = bytes(frame[head:end])
+    if mlen < size:
+        payload += bytes(size - mlen)
+    elif mlen > size:
+        payload = payload[:size]
+    try:
+        t = plan.unpack(payload)
+    except struct.error:
+        return None
+    arrays = plan.arrays
+    if arrays is None:
+        args: list[Any] = [t[o] for o in plan.order]
+    else:
+        args = []
+        for start, n in arrays:
+            v = t[start]
+            args.append(v if n == 1 or isinstance(v, bytes) else list(t[start : start + n]))
+    for i in plan.strings:
+        args[i] = args[i].rstrip(b"\x00")
+    try:
+        m = plan.cls(*args)
+    except Exception:  # noqa: BLE001 - pymavlink's decode reports it (as MAVError)
+        return None
+    m._signed = False  # noqa: SLF001 - the attributes pymavlink's decode sets
+    m._msgbuf = frame  # noqa: SLF001
+    m._payload = frame[6:end]  # noqa: SLF001 - pymavlink's slice (from 6, also for v2)
+    m._crc = crc  # noqa: SLF001
+    m._header = _HEADER_CLS(msg_id, 0, compat, mlen, seq, src_sys, src_comp)  # noqa: SLF001
+    return m

@@ -141,3 +141,61 @@ def test_a_value_out_of_range_is_refused_by_the_codec_as_before():
     assert codec.send(good) == _reference(good, 1, 1, 191)
     assert first == _reference(good, 0, 1, 191)
     assert codec._enc._packers[type(good)] is not None
+
+
+def _same_message(a, b) -> None:
+    assert type(a) is type(b)
+    va = {k: v for k, v in vars(a).items() if k != "_header"}
+    vb = {k: v for k, v in vars(b).items() if k != "_header"}
+    assert va == vb
+    assert vars(a._header) == vars(b._header)
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.data())
+def test_the_fast_decoder_gives_pymavlinks_object(data):
+    """decode_unsigned: the message pymavlink's decode gives, attribute by attribute (the
+    header, _msgbuf, _payload, _crc included), for MAVLink 2 frames (trailing zeros cut)
+    and MAVLink 1 frames of every message that has a MAVLink 1 form."""
+    cls = data.draw(st.sampled_from(CLASSES))
+    msg = _message(
+        cls,
+        lambda lo, hi: data.draw(st.integers(lo, hi)),
+        lambda: data.draw(st.floats(width=32, allow_nan=False)),
+    )
+    sender = dialect.MAVLink(None, data.draw(st.integers(1, 255)), data.draw(st.integers(0, 255)))
+    sender.seq = data.draw(st.integers(0, 255))
+    v1 = cls.id < 256 and data.draw(st.booleans())
+    frame = bytearray(msg.pack(sender, force_mavlink1=v1))
+    got = wire.decode_unsigned(bytearray(frame))
+    assert got is not None
+    _same_message(got, dialect.MAVLink(None, 255, 0).decode(bytearray(frame)))
+
+
+@pytest.mark.parametrize("cls", CLASSES, ids=lambda c: c.msgname)
+def test_the_fast_decoder_takes_every_message_of_the_dialect(cls):
+    zeros = _message(cls, lambda lo, hi: max(lo, 0) if lo <= 0 <= hi else lo, lambda: 0.0)
+    frame = bytearray(FrameEncoder(system_id=1, component_id=1).encode(zeros))
+    got = wire.decode_unsigned(bytearray(frame))
+    assert got is not None
+    _same_message(got, dialect.MAVLink(None, 255, 0).decode(bytearray(frame)))
+
+
+def test_the_fast_decoder_leaves_to_pymavlink_what_it_does_not_handle():
+    enc = FrameEncoder(system_id=1, component_id=1)
+    good = bytearray(enc.encode(dialect.MAVLink_named_value_float_message(5, b"FPID_KA", 1.5)))
+    bad_crc = bytearray(good)
+    bad_crc[-1] ^= 0xFF
+    signed = bytearray(good)
+    signed[2] = 0x01  # the signed flag (no signature follows: pymavlink's to refuse)
+    short = good[:-1]
+    unknown = bytearray(good)
+    unknown[7:10] = (0xFF, 0xFF, 0x00)  # a message id the dialect does not have
+    for frame in (bad_crc, signed, short, unknown):
+        assert wire.decode_unsigned(frame) is None
+    # and the codec still reports those as pymavlink's decode did
+    codec = MavlinkCodec(system_id=255, component_id=0)
+    assert codec.receive_datagram(bytes(bad_crc)) == []
+    assert codec.stats.bad_crc == 1
+    (msg,) = codec.receive_datagram(bytes(good))
+    assert (msg.name, msg.value, msg.time_boot_ms) == ("FPID_KA", 1.5, 5)
