@@ -46,7 +46,7 @@ _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 #: sim-bridge answers within a frame's work, and a sleeping process costs a wake-up
 DEMO_BUSY_POLL_US = 1000.0
 #: sim-bridge computes the next frame while the companion plans (sim_bridge.server)
-DEMO_LOCKSTEP_DEPTH = 1
+DEMO_LOCKSTEP_DEPTH = 2
 
 
 def free_udp_port() -> int:

@@ -3,16 +3,25 @@ obstacles and recorder (the edges are thin; the logic is in the pure modules).
 
 Theory of operation
 -------------------
-Tasks (named): ``rx`` takes every received message into the engagement machine (which
-keeps the vehicle state with the age of every part) and the obstacle parser, and wakes the
-control loop on each fresh LOCAL_POSITION_NED; ``control`` plans once per fresh position,
-or at least ``min_rate_hz`` by the wall clock (the watchdog: a stale position then brakes
-and holds), ticks the engagement machine, and sends what it queued (heartbeat, telemetry
-requests, mode and arming commands, setpoints); ``mqtt`` feeds the obstacle store when a
-broker is configured; ``stop`` ends everything on SIGINT/SIGTERM. A link that closes by
-itself (a USB UART unplugged) is reopened by ``rx`` with back-off (0.5 s doubling to 5 s)
-while ``control`` keeps deciding (nothing is sent meanwhile): the daemon does not crash,
-and the engagement machine, seeing the autopilot's HEARTBEAT stop, holds.
+Intake and the control step: the link hands each received datagram's messages to
+:meth:`CompanionService._on_messages` as it reads them (``MessageLink.on_messages``), which
+takes them into the engagement machine (which keeps the vehicle state with the age of every
+part; its state logic steps once per datagram) and the obstacle parser, and, if they
+brought a LOCAL_POSITION_NED, runs the control step at once: plan, tick the engagement
+machine, send what it queued (heartbeat, telemetry requests, mode and arming commands,
+the setpoint, the diagnostics), then the records that are off the hot path. Nothing else
+runs between a position's arrival and its setpoint (no task switch, no MQTT payload), and
+the tlog's order of frames in and out is the order of intake and decisions, which the
+replay relies on.
+
+Tasks (named): ``control`` is the watchdog: it steps whenever ``1 / min_rate_hz`` has
+passed without a step (a stale position then brakes and holds) and brakes when stopping;
+``rx`` watches the link; ``mqtt`` feeds the obstacle store when a broker is configured;
+``stop`` ends everything on SIGINT/SIGTERM. A link that closes by itself (a USB UART
+unplugged) is reopened by ``rx`` with back-off (0.5 s doubling to 5 s) while ``control``
+keeps deciding (nothing is sent meanwhile): the daemon does not crash, and the engagement
+machine, seeing the autopilot's HEARTBEAT stop, holds. An exception in the intake (a bug:
+the planner's own errors are failsafes) stops the daemon and is raised by :meth:`run`.
 
 Pacing follows the vehicle: each setpoint is stamped with the ``time_boot_ms`` of the
 position it was planned from, and the planner steps in the vehicle's time, so the daemon
@@ -172,13 +181,18 @@ class CompanionService:
         self._diag_msgs: list[Any] = []
         self._mqtt_task: asyncio.Task[None] | None = None
         self.mqtt: MqttObstacleSubscriber | None = None
+        self._link: MessageLink | None = None  # while running
+        self._stop: asyncio.Event | None = None
+        self._fatal: Exception | None = None  # what stopped the daemon from a callback
+        self._last_step_s = 0.0  # event-loop time of the last control step
+        self._next_notify_s = 0.0  # the daemon's clock of the next systemd WATCHDOG
 
     # ------------------------------------------------------------------ edges
     def _record(self, direction: Direction, frame: bytes) -> None:
         if self.tlog is None:
             return
         link = LINK_RECEIVED if direction is Direction.IN else LINK_SENT
-        self.tlog.write(int(self._wall() * 1e6), frame, link=link)
+        self.tlog.write_valid(int(self._wall() * 1e6), frame, link=link)
 
     async def run(self, stop: asyncio.Event) -> ServiceStats:
         cfg = self.config
@@ -192,6 +206,8 @@ class CompanionService:
         link = open_link(
             cfg.link.parsed_endpoint(), self.codec, raw_hook=self._record, queue_size=2000
         )
+        link.on_messages = self._on_messages
+        self._link, self._stop, self._fatal = link, stop, None
         try:
             async with link:
                 self.notifier.ready(f"link {cfg.link.endpoint}")
@@ -212,6 +228,9 @@ class CompanionService:
             if self.tlog is not None:
                 self._record_feeds()
                 self.tlog.close()
+            self._link = None
+        if self._fatal is not None:
+            raise self._fatal
         return self.stats
 
     def counters(self, link: MessageLink | None = None) -> dict[str, Any]:
@@ -287,8 +306,10 @@ class CompanionService:
         return self.mqtt
 
     async def _rx(self, link: Any, stop: asyncio.Event) -> None:
+        """Watches the link: received messages are taken in as they arrive
+        (:meth:`_on_messages`, the link's ``on_messages``); this task reopens the link when
+        it closes by itself, and takes in anything left queued (none, normally)."""
         while not stop.is_set():
-            # everything already queued (a datagram's frames), else wait for one message
             batch = link.drain()
             if not batch:
                 try:
@@ -302,19 +323,48 @@ class CompanionService:
                     await self._reopen(link, stop, exc)
                     continue
                 batch.extend(link.drain())
-            now = self._clock()
-            self.stats.messages_in += len(batch)
-            vclock = self.vclock
-            vehicle = self.engage.vehicle
-            for msg in batch:
-                mid = msg.get_msgId()
-                if mid == MSG_LOCAL_POSITION_NED and msg.get_srcSystem() == vehicle.system_id:
+            self._on_messages(batch)
+
+    def _on_messages(self, batch: list[Any]) -> None:
+        """One received batch (a datagram's messages), in the link's read callback: taken
+        in, then, if it brought a position, planned from at once (the setpoint goes out
+        before anything else is read). No exception escapes into the transport, where
+        asyncio would only log it: one stops the daemon and :meth:`run` raises it."""
+        try:
+            position = self._take(batch)
+            link, stop = self._link, self._stop
+            if position and link is not None and stop is not None and not stop.is_set():
+                self._control_step(link)
+        except Exception as exc:
+            logger.exception("taking in received messages failed: stopping")
+            if self._fatal is None:
+                self._fatal = exc
+            if self._stop is not None:
+                self._stop.set()
+
+    def _take(self, batch: list[Any]) -> bool:
+        """Received messages into the engagement machine (the vehicle state) and the
+        obstacle store; True if a LOCAL_POSITION_NED was among them."""
+        now = self._clock()
+        self.stats.messages_in += len(batch)
+        vclock = self.vclock
+        engage = self.engage
+        vehicle = engage.vehicle
+        position = False
+        for msg in batch:
+            mid = msg.get_msgId()
+            if mid == MSG_LOCAL_POSITION_NED:
+                if msg.get_srcSystem() == vehicle.system_id:
                     vclock.observe(msg.time_boot_ms, now)
-                self.engage.handle(msg, vclock.now(now))
-                if mid == MSG_LOCAL_POSITION_NED:
-                    self._wake.set()
-                elif mid in OBSTACLE_MESSAGES:
+                position = True
+                engage.handle(msg, vclock.now(now), step=False)
+            else:
+                engage.handle(msg, vclock.now(now), step=False)
+                if mid in OBSTACLE_MESSAGES:
                     self._obstacle_message(msg, now)
+        if batch:  # the engagement's state logic once, on the whole datagram
+            engage.step(vclock.now(now))
+        return position
 
     async def _reopen(self, link: MessageLink, stop: asyncio.Event, exc: LinkClosedError) -> None:
         """The link closed by itself (a USB UART unplugged, a pty gone): open it again, with
@@ -368,32 +418,21 @@ class CompanionService:
             self.store.upsert(FEED_SOURCE_MAVLINK, update.obstacles, now, scan=update.scan)
 
     async def _control(self, link: Any, stop: asyncio.Event) -> None:
+        """The watchdog: a step whenever ``1 / min_rate_hz`` has passed since the last one
+        (positions drive the steps, :meth:`_on_messages`; without them a stale position
+        brakes and holds), and the brake when stopping."""
         period = 1.0 / self.config.failsafe.min_rate_hz
-        next_watchdog = 0.0
+        loop = asyncio.get_running_loop()
+        self._last_step_s = loop.time()
         while not stop.is_set():
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(period):
-                    await self._wake.wait()
-            self._wake.clear()
-            if stop.is_set():
-                break
-            now = self._clock()
-            self._step(now)
-            out = self.engage.drain()
-            out.extend(self._extra)
-            self._extra.clear()
-            if link.is_open:  # not while a lost link is being reopened
-                link.send_batch_nowait(out)
-            if self._to_record is not None:
-                self._record_obstacles(*self._to_record)
-                self._to_record = None
-            if self._feeds_to_record:
-                self._record_feeds()
-            if self.tlog is not None:
-                self.tlog.maybe_flush(int(self._wall() * 1e6))
-            if self.notifier.watchdog_interval_s is not None and now >= next_watchdog:
-                self.notifier.watchdog()
-                next_watchdog = now + self.notifier.watchdog_interval_s
+            delay = self._last_step_s + period - loop.time()
+            if delay > 0.0:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(delay):
+                        await self._wake.wait()  # set when stopping
+                continue
+            self.stats.watchdog_wakeups += 1
+            self._control_step(link)
         # stopping: brake, so the vehicle holds instead of flying the last setpoint
         if self._was_streaming and self.engage.should_stream() and link.is_open:
             now = self.vclock.now(self._clock())
@@ -403,6 +442,29 @@ class CompanionService:
                 self.engage.setpoint(d.setpoint, stamp, now)
             link.send_batch_nowait(self.engage.drain())
             self.stats.brakes += 1
+
+    def _control_step(self, link: Any) -> None:
+        """Plan, send what the engagement queued (heartbeat, commands, the setpoint) and the
+        diagnostics, then the records that are off the hot path."""
+        self._last_step_s = asyncio.get_running_loop().time()
+        now = self._clock()
+        self._step(now)
+        out = self.engage.drain()
+        out.extend(self._extra)
+        self._extra.clear()
+        if link.is_open:  # not while a lost link is being reopened
+            link.send_batch_nowait(out)
+        if self._to_record is not None:
+            self._record_obstacles(*self._to_record)
+            self._to_record = None
+        if self._feeds_to_record:
+            self._record_feeds()
+        if self.tlog is not None:
+            self.tlog.maybe_flush(int(self._wall() * 1e6))
+        interval = self.notifier.watchdog_interval_s
+        if interval is not None and now >= self._next_notify_s:
+            self.notifier.watchdog()
+            self._next_notify_s = now + interval
 
     def _step(self, now: float) -> None:
         eng = self.engage
@@ -476,7 +538,9 @@ class CompanionService:
         """A STATUSTEXT (severity INFO) into the tlog only, from the recorder's component."""
         if self.tlog is not None:
             msg = build_message("STATUSTEXT", severity=6, text=text[:50])
-            self.tlog.write(int(self._wall() * 1e6), self._record_enc.encode(msg), link=LINK_SENT)
+            self.tlog.write_valid(
+                int(self._wall() * 1e6), self._record_enc.encode(msg), link=LINK_SENT
+            )
 
     def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int) -> None:
         """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""
@@ -485,7 +549,7 @@ class CompanionService:
             return
         stamp = int(self._wall() * 1e6)
         for m in msgs:
-            self.tlog.write(stamp, self._record_enc.encode(m), link=LINK_SENT)
+            self.tlog.write_valid(stamp, self._record_enc.encode(m), link=LINK_SENT)
 
     def _record_feed_mark(self, raw: bytes, now_s: float) -> None:
         """The MQTT subscriber is applying ``raw`` at ``now_s``: its marker, into the tlog
@@ -494,7 +558,7 @@ class CompanionService:
             return
         n, mark, keep = self.feed_recorder.mark(len(raw), now_s, self.stats.messages_in)
         frame = self._record_enc.frame(TUNNEL_PROTOTYPE, mark)
-        self.tlog.write(int(self._wall() * 1e6), frame, link=LINK_SENT)
+        self.tlog.write_valid(int(self._wall() * 1e6), frame, link=LINK_SENT)
         if keep:
             self._feeds_to_record.append((n, raw))
             if len(self._feeds_to_record) > _MAX_PENDING_FEEDS:
@@ -506,7 +570,7 @@ class CompanionService:
         if self.tlog is None or not pending:
             return
         stamp = int(self._wall() * 1e6)
-        write, frame, rec = self.tlog.write, self._record_enc.frame, self.feed_recorder
+        write, frame, rec = self.tlog.write_valid, self._record_enc.frame, self.feed_recorder
         for n, raw in pending:
             for payload in rec.data(n, raw):
                 write(stamp, frame(TUNNEL_PROTOTYPE, payload), link=LINK_SENT)

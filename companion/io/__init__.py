@@ -20,6 +20,12 @@ the codec. Every transport is a :class:`MessageLink`:
   whether it did; it drops (and counts, ``stats.tx_dropped``) rather than queue without
   bound when the OS pushes back or a ``udpin`` link has not heard a peer yet. ``await
   link.send(msg)`` first waits for the OS to accept more (flow control), then does the same.
+* ``link.on_messages = callback`` hands each received batch (the messages of one datagram
+  or one serial read) to ``callback`` synchronously, in the transport's read callback,
+  instead of the inbox: a consumer that must act on a message before anything else is
+  read (the daemon plans as soon as a position arrives) does not wait for a task switch,
+  and what it records as received is exactly what it has taken in. The inbox stays empty;
+  ``receive`` still raises :class:`LinkClosedError` when the link closes.
 * ``raw_hook(direction, frame)`` is called with the bytes of every valid frame received and
   every frame sent, exactly as on the wire, so a tlog recorder needs no re-encoding. Frames
   the codec dropped are not passed on; they are counted in ``link.codec.stats``.
@@ -140,6 +146,9 @@ class MessageLink:
         self.codec = codec
         self.name = name
         self.raw_hook = raw_hook
+        #: when set, called with each received batch (one datagram's or read's messages)
+        #: as it arrives, after the raw hook, instead of queueing them (see the notes)
+        self.on_messages: Callable[[list[MavMessage]], None] | None = None
         self.stats = LinkStats()
         self._inbox: deque[MavMessage] = deque(maxlen=queue_size)
         self._ready = asyncio.Event()
@@ -226,6 +235,15 @@ class MessageLink:
     def _deliver(self, msgs: list[MavMessage]) -> None:
         inbox = self._inbox
         hook = self.raw_hook
+        take = self.on_messages
+        if take is not None:  # the consumer takes them as they come, nothing is queued
+            if hook is not None:
+                for msg in msgs:
+                    hook(Direction.IN, bytes(msg.get_msgbuf()))
+            if msgs:
+                take(msgs)
+            self._maybe_log()
+            return
         for msg in msgs:
             if hook is not None:
                 hook(Direction.IN, bytes(msg.get_msgbuf()))

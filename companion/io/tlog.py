@@ -314,13 +314,24 @@ class TlogWriter:
                 f"frame of {n} bytes is not exactly one MAVLink frame "
                 f"(starts {bytes(frame[:3]).hex() or 'empty'})"
             )
+        if link is not None and link not in (0, 1, 2, 3):
+            raise LocalProtocolError(f"link = {link!r}: must be 0..3")
+        self.write_valid(timestamp_us, frame, link)
+
+    def write_valid(
+        self, timestamp_us: int, frame: bytes | bytearray | memoryview, link: int | None = None
+    ) -> None:
+        """:meth:`write` without its checks, for a caller whose frames and timestamps are
+        valid by construction (the daemon's recorder: frames its own codec made or decoded,
+        microseconds of its clock); ~15 records per control tick make the checks count."""
+        fh = self._file
+        if fh is None:
+            raise LocalProtocolError(f"{self.path}: write on a closed tlog writer")
         if link is not None:
-            if link not in (0, 1, 2, 3):
-                raise LocalProtocolError(f"link = {link!r}: must be 0..3")
             timestamp_us = (timestamp_us & ~3) | link
         fh.write(_TS.pack(timestamp_us) + frame)
         self.records += 1
-        self.bytes_written += 8 + n
+        self.bytes_written += 8 + len(frame)
         mark = self._mark_us
         if mark is None:
             self._mark_us = timestamp_us

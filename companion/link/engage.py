@@ -103,6 +103,7 @@ __all__ = [
 ]
 
 _D = dialect
+_MSG_COMMAND_ACK = int(dialect.MAVLINK_MSG_ID_COMMAND_ACK)
 MAV_RESULT_ACCEPTED: Final = int(_D.MAV_RESULT_ACCEPTED)
 MAV_RESULT_TEMPORARILY_REJECTED: Final = int(_D.MAV_RESULT_TEMPORARILY_REJECTED)
 MAV_RESULT_IN_PROGRESS: Final = int(_D.MAV_RESULT_IN_PROGRESS)
@@ -479,12 +480,18 @@ class Engagement:
         sp.count += 1
 
     # ------------------------------------------------------------------ input
-    def handle(self, msg: MavMessage, now_s: float) -> None:
-        """Take in one received message."""
+    def handle(self, msg: MavMessage, now_s: float, *, step: bool = True) -> None:
+        """Take in one received message. ``step`` False: the state logic waits for
+        :meth:`step` (a caller taking in a datagram's messages steps once, after them)."""
         v = self.vehicle
         v.handle(msg, now_s)
-        if msg.get_type() == "COMMAND_ACK" and self._ack_for_us(msg):
+        if msg.get_msgId() == _MSG_COMMAND_ACK and self._ack_for_us(msg):
             self._on_ack(msg, now_s)
+        if step:
+            self._step(now_s)
+
+    def step(self, now_s: float) -> None:
+        """The state logic on what has been taken in (no timers: that is :meth:`tick`)."""
         self._step(now_s)
 
     def tick(self, now_s: float) -> None:

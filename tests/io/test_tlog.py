@@ -331,3 +331,24 @@ def test_real_tlogs(name):
     assert round((got[-1].timestamp_us - got[0].timestamp_us) / 1e6, 1) == duration_s
     used = sum(8 + len(r.frame) for r in got)
     assert used + truncated_bytes == path.stat().st_size
+
+
+def test_write_valid_writes_what_write_writes(tmp_path):
+    """The daemon's unchecked path: the same records, counters and flushing as write()."""
+    from companion.io.tlog import TlogWriter
+    from companion.link.codec import MavlinkCodec
+
+    codec = MavlinkCodec(system_id=1, component_id=191)
+    frames = [
+        codec.encode("NAMED_VALUE_FLOAT", time_boot_ms=k, name=b"FPID_KA", value=0.5 * k)
+        for k in range(20)
+    ]
+    paths = []
+    for name, method in (("checked", "write"), ("valid", "write_valid")):
+        path = tmp_path / f"{name}.tlog"
+        with TlogWriter(path=path, flush_interval_us=1000) as w:
+            for k, f in enumerate(frames):
+                getattr(w, method)(1_000_000 + 400 * k, f, link=k % 4)
+            assert (w.records, w.bytes_written) == (20, sum(8 + len(f) for f in frames))
+        paths.append(path)
+    assert paths[0].read_bytes() == paths[1].read_bytes()
