@@ -29,8 +29,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from companion.link.codec import MavMessage, build_message
+from companion.link.codec import MavMessage, build_message, dialect
 from companion.planner.types import ObstacleSet
+
+_DEBUG_VECT: Final[Any] = dialect.MAVLink_debug_vect_message
 
 __all__ = [
     "COUNT_NAME",
@@ -113,13 +115,13 @@ class ObstacleRecorder:
                 text = f"{STATUS_PREFIX}{k}: {oid}"[:_STATUS_MAX]
                 out.append(build_message("STATUSTEXT", severity=_MAV_SEVERITY_DEBUG, text=text))
             for prefix, (x, y, z) in (
-                ("OBP", c[i]),
-                ("OBV", v[i]),
-                ("OBS", (r[i], h[i], 0.0)),
+                (b"OBP", c[i]),
+                (b"OBV", v[i]),
+                (b"OBS", (r[i], h[i], 0.0)),
             ):
-                out.append(
-                    build_message("DEBUG_VECT", name=f"{prefix}{k}", time_usec=usec, x=x, y=y, z=z)
-                )
+                # the class itself (what build_message makes, without its checks: these
+                # values are the store's, finite by construction; ~50 per snapshot)
+                out.append(_DEBUG_VECT(b"%s%d" % (prefix, k), usec, x, y, z))
         return out
 
 

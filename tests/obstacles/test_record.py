@@ -347,3 +347,25 @@ def _counters(log: Path) -> dict[str, Any]:
             out: dict[str, Any] = json.loads(line.split("counters: ", 1)[1])
             return out
     raise AssertionError(f"no counters line in {log}")
+
+
+def test_the_record_messages_are_what_build_message_makes():
+    """encode builds DEBUG_VECT with the class itself (no checks): the same objects, and so
+    the same frames, as build_message gives."""
+    obs = ObstacleSet(
+        ("tree", "bird"),
+        np.array([[1.0, 2.0, -3.0], [4.5, -6.0, -7.25]]),
+        np.array([[0.0, 0.0, 0.0], [1.5, -0.5, 0.0]]),
+        np.array([0.5, 1.25]),
+        np.array([10.0, 0.0]),
+    )
+    msgs = ObstacleRecorder(10.0).encode(obs, 12_345)
+    vects = [m for m in msgs if m.get_type() == "DEBUG_VECT"]
+    assert len(vects) == 6
+    for m in vects:
+        ref = build_message("DEBUG_VECT", name=m.name, time_usec=12_345_000, x=m.x, y=m.y, z=m.z)
+        mine = {k: v for k, v in vars(m).items() if k != "_header"}
+        assert mine == {k: v for k, v in vars(ref).items() if k != "_header"}
+        assert vars(m._header) == vars(ref._header)
+        enc = FrameEncoder(system_id=1, component_id=155)
+        assert enc.encode(m) == FrameEncoder(system_id=1, component_id=155).encode(ref)
