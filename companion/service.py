@@ -26,9 +26,11 @@ the planner's own errors are failsafes) stops the daemon and is raised by :meth:
 Pacing follows the vehicle: each setpoint is stamped with the ``time_boot_ms`` of the
 position it was planned from, and the planner steps in the vehicle's time, so the daemon
 follows a SITL faster than real time, and sim-bridge's lockstep (it waits for that stamp).
-The planner's state of mind (k_a, k_b, zeta, e, de) goes out after every plan as
-NAMED_VALUE_FLOAT stamped the same way: a ground station can plot it, the tlog keeps it,
-and in lockstep it is the answer even while the companion is not commanding.
+The planner's state of mind (k_a, k_b, zeta, e, de, e_m) is written after every plan as
+NAMED_VALUE_FLOAT stamped the same way: FPID_KA on the link (a ground station can plot it,
+and in lockstep it is the answer even while the companion is not commanding), the other
+five into the tlog only, from the recorder's component 155, right after the send (all six
+at 50 Hz would take about a tenth of a 921,600-baud UART). The tlog keeps all six.
 
 Recording: every frame in and out (the transport's raw hook) goes to the tlog with the
 wall-clock time, MAVProxy's link bits 0 (received) / 3 (sent); flushed at least every
@@ -179,6 +181,7 @@ class CompanionService:
         self._brake_reason: Reason | None = None  # the failsafe braking now, for the log
         self._extra: list[Any] = []  # diagnostics, sent after the engagement's messages
         self._diag_msgs: list[Any] = []
+        self._diag_to_record: list[Any] = []  # FPID_KB..FPID_EM, for the tlog only
         self._mqtt_task: asyncio.Task[None] | None = None
         self.mqtt: MqttObstacleSubscriber | None = None
         self._link: MessageLink | None = None  # while running
@@ -454,6 +457,10 @@ class CompanionService:
         self._extra.clear()
         if link.is_open:  # not while a lost link is being reopened
             link.send_batch_nowait(out)
+        if self._diag_to_record:
+            if link.is_open:  # with the FPID_KA that went out, or not at all
+                self._record_diagnostics()
+            self._diag_to_record = []
         if self._to_record is not None:
             self._record_obstacles(*self._to_record)
             self._to_record = None
@@ -542,6 +549,17 @@ class CompanionService:
                 int(self._wall() * 1e6), self._record_enc.encode(msg), link=LINK_SENT
             )
 
+    def _record_diagnostics(self) -> None:
+        """FPID_KB .. FPID_EM of the last plan, into the tlog only (after the setpoint and
+        FPID_KA went out), from the recorder's component."""
+        msgs, self._diag_to_record = self._diag_to_record, []
+        if self.tlog is None:
+            return
+        stamp = int(self._wall() * 1e6)
+        write, encode = self.tlog.write_valid, self._record_enc.encode
+        for m in msgs:
+            write(stamp, encode(m), link=LINK_SENT)
+
     def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int) -> None:
         """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""
         msgs = self.obstacle_recorder.maybe_record(obstacles, time_boot_ms)
@@ -588,4 +606,9 @@ class CompanionService:
             v = float(value)
             m.time_boot_ms = d.time_boot_ms
             m.value = v if math.isfinite(v) else 0.0  # NaN before the first plan
-        self._extra.extend(msgs)
+        # FPID_KA goes on the link (a ground station sees the gain; in lockstep it is the
+        # answer while the companion is not commanding); the other five go into the tlog
+        # only, after the send: six NAMED_VALUE_FLOAT at 50 Hz would take about a tenth of
+        # a 921,600-baud UART, and the autopilot would parse them for nothing
+        self._extra.append(msgs[0])
+        self._diag_to_record = msgs[1:]

@@ -24,3 +24,8 @@ if [ ! -f "$stamp" ]; then
     rm -f .venv/.installed-*
     touch "$stamp"
 fi
+# Byte-compile the project's own modules (the editable install leaves them as source). With
+# PYTHONDONTWRITEBYTECODE set, as on this project's CI machine, every process would
+# otherwise compile them again at start-up: about 0.14 s each, twice per `companion demo`.
+# Up-to-date files are skipped, so this costs little when nothing changed.
+.venv/bin/python -m compileall -q companion sim_bridge >/dev/null

@@ -371,6 +371,7 @@ class _SessionRun:
     # ------------------------------------------------------------------ the walk
     def run(self) -> SessionSummary:
         controllers = self.session.controllers
+        diag_recorders = {(a, RECORDER_COMPONENT_ID) for a, _ in controllers}
         tracker = self.tracker
         for ev in self.session.events:
             t = ev.t_us / 1e6
@@ -380,7 +381,9 @@ class _SessionRun:
             msg = ev.msg
             mid = msg.get_msgId()
             src = (msg.get_srcSystem(), msg.get_srcComponent())
-            if src in controllers:
+            if src in controllers or (mid == MSG_NAMED_VALUE_FLOAT and src in diag_recorders):
+                # the daemon's outputs: its setpoints and FPID_* (FPID_KA on the link, the
+                # rest from its recorder, tlog only)
                 self._recorded_output(ev, mid, msg, t)
                 continue
             if self.pending is not None:

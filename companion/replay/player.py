@@ -5,8 +5,9 @@ Theory of operation
 :func:`playback_frames` (pure) picks the frames to send and when: every valid frame from
 the vehicle's system (all its components: autopilot, camera, gimbal...), as recorded, byte
 for byte -- not the ground station's, not a radio's, and not those of a controller that
-commanded the vehicle (a recorded companion, a script sending setpoints): the listener,
-typically a running ``companion run``, is the controller now. Each frame gets its offset
+commanded the vehicle (a recorded companion, with its record-only frames, or a script
+sending setpoints): the listener, typically a running ``companion run``, is the
+controller now. Each frame gets its offset
 from the first one in recorded time, with any silence longer than ``max_gap_s`` (a
 session gap of a log MAVProxy appended to, a dead link) shortened to ``max_gap_s``.
 
@@ -25,6 +26,7 @@ from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
 from typing import Final
 
+from companion.obstacles.record import RECORDER_COMPONENT_ID
 from companion.replay.timeline import Timeline
 
 __all__ = ["MAX_GAP_S", "PlayStats", "play", "play_udp", "playback_frames"]
@@ -61,6 +63,8 @@ def playback_frames(
         if s.vehicle is None:
             continue
         others = {a << 8 | b for a, b in s.controllers | s.setpoint_sources}
+        # and the recorded companion's record-only frames (its recorder, tlog only)
+        others |= {a << 8 | RECORDER_COMPONENT_ID for a, _ in s.controllers}
         others.add(companion_ids[0] << 8 | companion_ids[1])
         others.discard(s.vehicle[0] << 8 | s.vehicle[1])
         ranges.append((s.first_index, s.last_index, s.vehicle[0], frozenset(others)))

@@ -136,3 +136,20 @@ def test_bench_replay_reports_throughput_and_ratio() -> None:
     assert r["replay_msgs_per_s"] > 0
     assert r["replay_vs_pymavlink"] > 0
     assert r["replay_planned_steps"] > 0
+
+
+def test_playback_of_our_own_flight_sends_the_vehicle_and_its_sensors_only(
+    crossing_flight: Path,
+) -> None:
+    """A daemon's tlog: the autopilot's and the world's sensor frames go; the companion's
+    frames (component 191) and its recorder's record-only frames (155: obstacle record,
+    MQTT feeds, FPID_KB..FPID_EM) do not, though they carry the vehicle's system id."""
+    path = crossing_flight / "flight.tlog"
+    recs = [(r.timestamp_us, r.frame) for r in iter_tlog(path)]
+    frames = playback_frames(iter(recs), read_timeline(path))
+    sent = {_src(f) for _, f in frames}
+    recorded = {_src(f) for _, f in recs}
+    assert {(1, 155), (1, 191)} <= recorded
+    assert (1, 1) in sent
+    assert not sent & {(1, 155), (1, 191)}
+    assert len(frames) == sum(1 for _, f in recs if _src(f)[1] not in (155, 191))
