@@ -4,7 +4,8 @@ UDP in lockstep, flying a scenario; then the flight's metrics from its tlog alon
 Steps: write a companion configuration into ``DIR`` (link ``udpin`` on a free loopback
 port, arming and takeoff allowed, tlog ``DIR/flight.tlog``, MQTT on when a broker answers
 at the URL), start ``companion run`` and wait until it listens, start ``sim-bridge
---lockstep`` (its movers published on MQTT too when the broker is there), wait for the
+--lockstep --lockstep-depth 2`` (the movers published on MQTT when the broker is there,
+with its MAVLink obstacle broadcasts off; on MAVLink otherwise), wait for the
 scenario's duration of simulated time, stop the companion with SIGTERM, and compute
 ``DIR/metrics.json`` from the tlog: the vehicle's positions and attitude as the autopilot
 reported them, the setpoints the companion sent, and the scenario's obstacles moved to
@@ -93,6 +94,19 @@ def write_companion_toml(
         lines.append(f"topic = {json.dumps(mqtt_topic)}")
     lines += ["[record]", f"tlog = {json.dumps(str(tlog))}", ""]
     path.write_text("\n".join(lines) + extra)
+    return path
+
+
+def _mqtt_only_config(out_dir: Path) -> Path:
+    """sim-bridge's configuration with the obstacle broadcasts on MAVLink switched off."""
+    path = out_dir / "sim_bridge.toml"
+    path.write_text(
+        "# written by companion demo: the movers go over MQTT only\n"
+        + "".join(
+            f"[session.broadcast.{kind}]\nenabled = false\n"
+            for kind in ("obstacle_distance", "obstacle_distance_3d", "adsb")
+        )
+    )
     return path
 
 
@@ -243,7 +257,9 @@ def run_demo(
                 "--stats",
             ]
             if use_mqtt:
-                cmd += ["--mqtt", mqtt_url]
+                # the movers over MQTT, instead of MAVLink (the static obstacles are in the
+                # companion's scenario): one feed, as a companion with a broker would have
+                cmd += ["--mqtt", mqtt_url, "--config", str(_mqtt_only_config(out_dir))]
             limit = timeout_s if timeout_s is not None else 120.0 + sc.duration_s / 5.0
             sim = subprocess.run(  # noqa: S603
                 cmd, capture_output=True, text=True, timeout=limit, check=False, cwd=_PROJECT_ROOT

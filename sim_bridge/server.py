@@ -70,6 +70,8 @@ logger = logging.getLogger(__name__)
 #: longest a lockstep wait blocks the thread before the event loop gets a turn (signals,
 #: the MQTT publisher, the other links), wall s
 _BLOCK_SLICE_S = 0.02
+#: longest a lockstep frame waits for the MQTT publisher to take the previous payload, s
+_PUBLISH_WAIT_S = 0.05
 
 
 def _spin_recv(sock: socket.socket, spin_s: float) -> tuple[bytes, Any] | None:
@@ -329,9 +331,24 @@ async def serve(
                 per_link.setdefault(i, []).append(frame)
             for i, frames in per_link.items():
                 links[i].send_frames_nowait(frames)
-            for payload in sess.take_payloads():
-                if publisher is not None:
-                    publisher.offer(payload)  # never waits: a latest-value slot
+
+        async def offer_payloads() -> None:
+            """The MQTT payloads of the frame to the publisher (a latest-value slot). In
+            lockstep, a payload still unpublished when the next one is due holds the frame
+            (up to ``_PUBLISH_WAIT_S``, while the broker is connected): simulated time does
+            not outrun the publisher, so no payload is replaced unsent however fast the
+            frames go."""
+            payloads = sess.take_payloads()
+            if publisher is None:
+                return
+            for payload in payloads:
+                if config.lockstep and publisher.pending and publisher.stats.connected:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(
+                            publisher.wait_until(lambda _s: not publisher.pending),
+                            _PUBLISH_WAIT_S,
+                        )
+                publisher.offer(payload)
 
         async def pace() -> None:
             loop = asyncio.get_running_loop()
@@ -380,6 +397,7 @@ async def serve(
                     sess.advance(sess.t_s + config.frame_s)
                     stats.frames += 1
                     flush()
+                    await offer_payloads()
             except LinkClosedError:
                 pass  # stopping: the links were closed under a wait
             finally:
