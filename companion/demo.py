@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from companion.io.tlog import LINK_SENT, iter_tlog
+from companion.io.udp import udp_port_bound
 from companion.link.codec import MavlinkCodec
 from companion.planner.paths import build_path
 from companion.planner.types import Setpoint
@@ -108,6 +109,13 @@ def _mqtt_only_config(out_dir: Path) -> Path:
         )
     )
     return path
+
+
+def _listening(port: int) -> bool:
+    """Is the companion's UDP port on 127.0.0.1 bound (from the kernel's tables; where
+    they cannot be read, by trying to bind it)?"""
+    bound = udp_port_bound("127.0.0.1", port)
+    return _port_bound(port) if bound is None else bound
 
 
 def _port_bound(port: int) -> bool:
@@ -233,12 +241,8 @@ def run_demo(
             stderr=subprocess.STDOUT,
             cwd=_PROJECT_ROOT,
         )
+        sim: subprocess.Popen[str] | None = None
         try:
-            deadline = time.monotonic() + 30.0
-            while not _port_bound(port):
-                if comp.poll() is not None or time.monotonic() > deadline:
-                    raise RuntimeError(f"the companion did not start: see {out_dir}/companion.log")
-                time.sleep(0.05)
             cmd = [
                 sys.executable,
                 "-m",
@@ -260,12 +264,27 @@ def run_demo(
                 # the movers over MQTT, instead of MAVLink (the static obstacles are in the
                 # companion's scenario): one feed, as a companion with a broker would have
                 cmd += ["--mqtt", mqtt_url, "--config", str(_mqtt_only_config(out_dir))]
-            limit = timeout_s if timeout_s is not None else 120.0 + sc.duration_s / 5.0
-            sim = subprocess.run(  # noqa: S603
-                cmd, capture_output=True, text=True, timeout=limit, check=False, cwd=_PROJECT_ROOT
+            # at once: sim-bridge's start-up overlaps the companion's, and in lockstep it
+            # waits, before its first frame, until the companion listens on the port
+            sim = subprocess.Popen(  # noqa: S603
+                cmd,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                cwd=_PROJECT_ROOT,
             )
-            (out_dir / "sim_bridge.log").write_text(sim.stderr)
+            deadline = time.monotonic() + 30.0
+            while not _listening(port):
+                if comp.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(f"the companion did not start: see {out_dir}/companion.log")
+                time.sleep(0.01)
+            limit = timeout_s if timeout_s is not None else 120.0 + sc.duration_s / 5.0
+            sim_out, sim_err = sim.communicate(timeout=limit)
+            (out_dir / "sim_bridge.log").write_text(sim_err)
         finally:
+            if sim is not None and sim.poll() is None:
+                sim.kill()
+                sim.communicate()
             comp.terminate()
             with contextlib.suppress(subprocess.TimeoutExpired):
                 comp.wait(15)
@@ -279,6 +298,6 @@ def run_demo(
     metrics["companion_exit_code"] = comp.returncode
     metrics["sim_bridge_exit_code"] = sim.returncode
     with contextlib.suppress(json.JSONDecodeError):
-        metrics["sim_bridge"] = json.loads(sim.stdout or "{}")
+        metrics["sim_bridge"] = json.loads(sim_out or "{}")
     (out_dir / "metrics.json").write_text(json.dumps(metrics, indent=2))
     return metrics

@@ -19,18 +19,26 @@ Pacing:
   SET_POSITION_TARGET_LOCAL_NED it planned from that position; any message with a
   ``time_boot_ms`` field counts, e.g. a NAMED_VALUE_FLOAT, so a companion that is not
   commanding can still keep time). After each frame that sent a position on the lockstep
-  link (the first endpoint) the loop waits until the answer is back, sending everything
-  the companion sent before its answer into the simulation first, then advances at once,
-  with no wall-clock sleep: a deterministic companion gives a bit-identical flight. The
-  peer should listen before sim-bridge starts; it has ``lockstep_start_timeout_s`` to
-  answer the first position. Whenever it falls silent for ``lockstep_timeout_s`` of wall
-  time, the loop paces at ``speed`` instead, so a peer that does not take part (MAVSDK, a
-  ground station) never stalls it, and a lockstep peer that answers again re-engages.
-  While it waits, the loop reads the lockstep link's socket itself (``select``, in slices
-  of at most 20 ms, through the link's own receive path), not through the event loop: a
-  round trip through the selector, the reader callback and the inbox future costs more
-  than a frame of simulation. Every frame still gives the event loop one turn, so the MQTT
-  publisher, the other links and a stop request are served as before.
+  link (the first endpoint) the loop waits until the answer is back, taking the
+  companion's messages into the simulation in order up to the answer (later ones wait for
+  the next frame), then advances at once, with no wall-clock sleep: a deterministic
+  companion gives a bit-identical flight. With ``lockstep_depth`` 2 the wait is for the
+  answer to the position before the last one: the next frame is computed while the
+  companion plans (each setpoint then acts one frame later). A peer
+  on a loopback ``udpout`` address may start later: before the first frame sim-bridge waits
+  (up to ``lockstep_start_timeout_s``) until the peer's port is bound (read from the
+  kernel's tables); a remote peer should listen before sim-bridge starts. The peer has
+  ``lockstep_start_timeout_s`` to answer the first position. Whenever it falls silent for
+  ``lockstep_timeout_s`` of wall time, the loop paces at ``speed`` instead, so a peer that
+  does not take part (MAVSDK, a ground station) never stalls it, and a lockstep peer that
+  answers again re-engages. While it waits, the loop reads the lockstep link's socket
+  itself (polling it for up to ``lockstep_spin_us``, then ``select`` in slices of at most
+  20 ms, through the link's own receive path), not through the event loop: a round trip
+  through the selector, the reader callback and the inbox future costs more than a frame
+  of simulation. Every frame still gives the event loop one turn, so the MQTT publisher,
+  the other links and a stop request are served as before; a frame whose MQTT payload is
+  due while the previous one is still unpublished waits for the publisher (at most
+  ``_PUBLISH_WAIT_S``, while connected), so no payload is replaced unsent.
 
 The session encodes the frames (:meth:`~sim_bridge.session.SitlSession.outgoing`); the
 links only batch them into datagrams (:meth:`_SimUdpLink.send_frames_nowait`).
@@ -44,6 +52,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import ipaddress
 import logging
 import select
 import socket
@@ -57,8 +66,8 @@ from pydantic import Field
 
 from companion.config import StrictModel
 from companion.io import Direction, LinkClosedError
-from companion.io.udp import UdpLink
-from companion.link.endpoints import Endpoint
+from companion.io.udp import UdpLink, udp_port_bound
+from companion.link.endpoints import Endpoint, EndpointKind
 from companion.scenario.models import Scenario
 from sim_bridge.io.mqtt import MqttPublisher, MqttPublisherConfig
 from sim_bridge.session import MAX_LOCKSTEP_DEPTH, SessionConfig, SitlSession
@@ -72,6 +81,23 @@ logger = logging.getLogger(__name__)
 _BLOCK_SLICE_S = 0.02
 #: longest a lockstep frame waits for the MQTT publisher to take the previous payload, s
 _PUBLISH_WAIT_S = 0.05
+#: how often lockstep checks, before its first frame, whether a loopback peer listens, s
+_PEER_POLL_S = 0.005
+
+
+def _loopback_peer_missing(ep: Endpoint) -> bool:
+    """True when ``ep`` sends to a loopback address where no UDP socket is bound yet
+    (:func:`~companion.io.udp.udp_port_bound`, read from the kernel's tables, so the peer's
+    own bind is never disturbed). False for any other endpoint: a peer elsewhere cannot be
+    seen, and is expected to listen already."""
+    if ep.kind is not EndpointKind.UDPOUT:
+        return False
+    host, port = ep.address
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+    return loopback and udp_port_bound(host, port) is False
 
 
 def _spin_recv(sock: socket.socket, spin_s: float) -> tuple[bytes, Any] | None:
@@ -352,6 +378,15 @@ async def serve(
 
         async def pace() -> None:
             loop = asyncio.get_running_loop()
+            if config.lockstep:
+                # a peer on this machine that is not listening yet would lose the first
+                # position (and the lockstep wait for its answer): start when it listens
+                deadline = loop.time() + config.lockstep_start_timeout_s
+                while _loopback_peer_missing(endpoints[0]) and loop.time() < deadline:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(stop.wait(), _PEER_POLL_S)
+                    if stop.is_set():
+                        return
             wall0 = loop.time()
             sim0 = sess.t_s
             t0 = time.perf_counter()

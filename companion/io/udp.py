@@ -34,7 +34,44 @@ from companion.io import MessageLink, RawHook, TransportError
 from companion.link.codec import MavlinkCodec
 from companion.link.endpoints import Endpoint, EndpointError, EndpointKind
 
-__all__ = ["UdpLink"]
+__all__ = ["UdpLink", "udp_port_bound"]
+
+_PROC_UDP = ("/proc/net/udp", "/proc/net/udp6")
+_WILDCARD_HEX = frozenset({"00000000", "0" * 32})
+_LOOPBACK6_HEX = "00000000000000000000000001000000"  # ::1 as /proc/net/udp6 writes it
+
+
+def udp_port_bound(host: str, port: int) -> bool | None:
+    """Is a UDP socket bound to ``port`` at ``host`` (a loopback address) or at the wildcard,
+    on this machine? From ``/proc/net/udp`` and ``udp6``: reading them disturbs nothing,
+    where trying to bind the port would, for a moment, take it from the process about to.
+    None where they cannot be read (not Linux)."""
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return None
+    if ip.version == 4:
+        want = {bytes(reversed(ip.packed)).hex().upper()}
+    else:
+        want = {_LOOPBACK6_HEX} if ip == ipaddress.IPv6Address("::1") else set()
+    suffix = f":{port:04X}"
+    found = False
+    for table in _PROC_UDP:
+        try:
+            with open(table, encoding="ascii") as fh:  # noqa: PTH123 (a proc table)
+                lines = fh.readlines()[1:]
+        except OSError:
+            continue
+        found = True
+        for line in lines:
+            fields = line.split(None, 2)
+            if len(fields) < 2 or not fields[1].endswith(suffix):
+                continue
+            addr = fields[1][: -len(suffix)]
+            if addr in want or addr in _WILDCARD_HEX:
+                return True
+    return False if found else None
+
 
 logger = logging.getLogger(__name__)
 

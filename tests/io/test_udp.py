@@ -319,3 +319,30 @@ async def test_interoperates_with_pymavlink_mavutil(monkeypatch):
                 conn.close()
     finally:
         mavutil.mavlink, mavutil.current_dialect = saved
+
+
+def test_udp_port_bound_reads_the_kernels_tables_without_binding():
+    import socket
+
+    from companion.io.udp import udp_port_bound
+
+    lo = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    lo.bind(("127.0.0.1", 0))
+    wild = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    wild.bind(("0.0.0.0", 0))
+    six = socket.socket(socket.AF_INET6, socket.SOCK_DGRAM)
+    six.bind(("::1", 0))
+    free = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    free.bind(("127.0.0.1", 0))
+    free_port = free.getsockname()[1]
+    free.close()
+    try:
+        assert udp_port_bound("127.0.0.1", lo.getsockname()[1]) is True
+        assert udp_port_bound("127.0.0.1", wild.getsockname()[1]) is True  # the wildcard
+        assert udp_port_bound("::1", six.getsockname()[1]) is True
+        assert udp_port_bound("::1", lo.getsockname()[1]) is False  # IPv4 only
+        assert udp_port_bound("127.0.0.1", free_port) is False
+        assert udp_port_bound("localhost", lo.getsockname()[1]) is None  # not an address
+    finally:
+        for s in (lo, wild, six):
+            s.close()

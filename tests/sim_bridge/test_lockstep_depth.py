@@ -105,3 +105,33 @@ def test_depth_two_over_udp_is_bit_identical_from_run_to_run():
         assert st.lockstep_frames == st.frames - 1 > 0
     assert len(a) >= 190
     assert a == b
+
+
+def test_lockstep_waits_for_a_loopback_peer_that_is_not_listening_yet():
+    """Started before its peer binds, sim-bridge waits (before its first frame) until the
+    peer's port is bound, so the first position is heard and answered: no start timeout."""
+    import socket
+    import time
+
+    from companion.demo import free_udp_port
+
+    port = free_udp_port()
+    cfg = ServerConfig(endpoints=[f"udpout:127.0.0.1:{port}"], lockstep=True, duration_s=1.0)
+    stop = threading.Event()
+    out: dict = {}
+    th = run_server(cfg, stop, out)
+    time.sleep(0.4)  # sim-bridge is up and waiting; nothing is bound at the port yet
+    assert th.is_alive()
+    client = LockstepClient(port=port, rate_hz=50)
+    try:
+        res = client.run(1000)
+    finally:
+        th.join(20)
+        client.close()
+    st = out["stats"]
+    assert st.lockstep_timeouts == 0
+    assert st.lockstep_frames == st.frames - 1 == 49
+    assert res.last_time_boot_ms >= 980
+    # and the probe never bound the port itself: it is free again once the client closed
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
