@@ -15,7 +15,7 @@ from companion.scenario.models import load_scenario
 from sim_bridge.lockstep_client import LockstepClient
 from sim_bridge.server import ServerConfig
 from sim_bridge.session import SessionConfig, SitlSession
-from tests.sim_bridge.test_sitl_udp import run_server
+from tests.sim_bridge.test_sitl_udp import lockstep_run, run_server
 
 PAPER = load_scenario("paper")
 
@@ -79,26 +79,9 @@ def test_bad_depths_are_refused():
         ServerConfig(lockstep_depth=5)
 
 
-def _run(seconds: float, depth: int) -> tuple[list[bytes], dict]:
-    client = LockstepClient(rate_hz=50, velocity_ned_mps=(0.5, 0.0, 0.0), record=True)
-    cfg = ServerConfig(
-        endpoints=[f"udpout:127.0.0.1:{client.port}"],
-        lockstep=True,
-        lockstep_depth=depth,
-        duration_s=seconds,
-    )
-    stop = threading.Event()
-    out: dict = {}
-    th = run_server(cfg, stop, out)
-    res = client.run(int(seconds * 1000))
-    th.join(20)
-    client.close()
-    return res.received, out
-
-
 def test_depth_two_over_udp_is_bit_identical_from_run_to_run():
-    a, out_a = _run(4.0, 2)
-    b, out_b = _run(4.0, 2)
+    a, out_a = lockstep_run(4.0, depth=2, velocity_ned_mps=(0.5, 0.0, 0.0))
+    b, out_b = lockstep_run(4.0, depth=2, velocity_ned_mps=(0.5, 0.0, 0.0))
     for out in (out_a, out_b):
         st = out["stats"]
         assert st.lockstep_timeouts == 0

@@ -216,13 +216,21 @@ def test_garbage_datagrams_are_counted_and_dropped(px4_server):
     assert 4 <= n <= 6, (n, time.monotonic() - t0)
 
 
-def _lockstep_run(seconds: float, spin_us: float = 1000.0) -> tuple[list[bytes], dict]:
+def lockstep_run(
+    seconds: float,
+    spin_us: float = 1000.0,
+    *,
+    depth: int = 1,
+    velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
+) -> tuple[list[bytes], dict]:
+    """sim-bridge in lockstep with a LockstepClient: the datagrams it received, the stats."""
     client = LockstepClient(
-        rate_hz=50, velocity_ned_mps=(0.0, 0.0, 0.0), record=True, spin_us=spin_us
+        rate_hz=50, velocity_ned_mps=velocity_ned_mps, record=True, spin_us=spin_us
     )
     cfg = ServerConfig(
         endpoints=[f"udpout:127.0.0.1:{client.port}"],
         lockstep=True,
+        lockstep_depth=depth,
         duration_s=seconds,
         lockstep_spin_us=spin_us,
     )
@@ -238,8 +246,8 @@ def _lockstep_run(seconds: float, spin_us: float = 1000.0) -> tuple[list[bytes],
 def test_lockstep_gives_bit_identical_telemetry():
     # the second run sleeps in every wait where the first polls (busy waits): how the
     # answer is waited for changes nothing the simulation does
-    a, out_a = _lockstep_run(6.0)
-    b, out_b = _lockstep_run(6.0, spin_us=0.0)
+    a, out_a = lockstep_run(6.0)
+    b, out_b = lockstep_run(6.0, spin_us=0.0)
     assert out_a["stats"].lockstep_timeouts == 0
     assert 0.0 < out_a["stats"].lockstep_wait_s < out_a["stats"].wall_s
     assert 0.0 < out_b["stats"].lockstep_wait_s < out_b["stats"].wall_s
