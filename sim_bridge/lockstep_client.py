@@ -24,14 +24,14 @@ from __future__ import annotations
 import select
 import socket
 import struct
-import time
 from dataclasses import dataclass, field
 from typing import Any, Final
 
+from companion.io.busypoll import recv_polling
 from companion.link.codec import MavlinkCodec, dialect
 from companion.link.framing import crc16
 
-__all__ = ["LockstepClient", "LockstepResult"]
+__all__ = ["LockstepClient", "LockstepResult", "position_interval_command"]
 
 MSG_HEARTBEAT = 0
 MSG_LOCAL_POSITION_NED = 32
@@ -46,6 +46,23 @@ _SP_FORMAT: Final[struct.Struct] = struct.Struct(_SP_CLS.unpacker.format)
 _SP_CRC_EXTRA: Final = bytes((_SP_CLS.crc_extra,))
 _U32: Final = struct.Struct("<I")
 _U16: Final = struct.Struct("<H")
+
+
+def position_interval_command(target_system: int, target_component: int, rate_hz: float) -> Any:
+    """COMMAND_LONG SET_MESSAGE_INTERVAL asking for LOCAL_POSITION_NED at ``rate_hz``."""
+    return dialect.MAVLink_command_long_message(
+        target_system,
+        target_component,
+        dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
+        0,
+        float(MSG_LOCAL_POSITION_NED),
+        1e6 / rate_hz,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+        0.0,
+    )
 
 
 def _crc_ok(frame: bytes, end: int, crc_extra: bytes) -> bool:
@@ -107,18 +124,8 @@ class LockstepClient:
 
     def _interval_command(self, heartbeat: Any) -> bytes:
         """SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at ``rate_hz``, to the heartbeat's sender."""
-        cmd = dialect.MAVLink_command_long_message(
-            heartbeat.get_srcSystem(),
-            heartbeat.get_srcComponent(),
-            dialect.MAV_CMD_SET_MESSAGE_INTERVAL,
-            0,
-            float(MSG_LOCAL_POSITION_NED),
-            1e6 / self._rate,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
+        cmd = position_interval_command(
+            heartbeat.get_srcSystem(), heartbeat.get_srcComponent(), self._rate
         )
         mav = self._mav
         mav.seq = self._seq
@@ -150,18 +157,12 @@ class LockstepClient:
         which costs more than this peer's whole turnaround), then waited for in select
         until the timeout; None on timeout."""
         sock = self._sock
-        recv = sock.recvfrom
-        clock = time.perf_counter
-        end = clock() + self._spin_s
-        while True:
-            try:
-                return recv(65535)
-            except BlockingIOError:
-                if clock() >= end:
-                    break
+        got = recv_polling(sock, self._spin_s)
+        if got is not None:
+            return got
         if not select.select((sock,), (), (), self._timeout_s)[0]:
             return None
-        return recv(65535)
+        return sock.recvfrom(65535)
 
     def run(self, until_time_boot_ms: int) -> LockstepResult:
         """Serve until a position at or past ``until_time_boot_ms``, or the server is gone."""

@@ -66,6 +66,7 @@ from pydantic import Field
 
 from companion.config import StrictModel
 from companion.io import Direction, LinkClosedError
+from companion.io.busypoll import recv_polling
 from companion.io.udp import UdpLink, udp_port_bound
 from companion.link.endpoints import Endpoint, EndpointKind
 from companion.scenario.models import Scenario
@@ -98,19 +99,6 @@ def _loopback_peer_missing(ep: Endpoint) -> bool:
     except ValueError:
         return False
     return loopback and udp_port_bound(host, port) is False
-
-
-def _spin_recv(sock: socket.socket, spin_s: float) -> tuple[bytes, Any] | None:
-    """A datagram from the non-blocking ``sock`` if one arrives within ``spin_s`` (busy)."""
-    clock = time.perf_counter
-    end = clock() + spin_s
-    recv = sock.recvfrom
-    while True:
-        try:
-            return recv(65535)
-        except BlockingIOError:
-            if clock() >= end:
-                return None
 
 
 class _SimUdpLink(UdpLink):
@@ -160,7 +148,7 @@ class _SimUdpLink(UdpLink):
             except BlockingIOError:
                 if timeout_s <= 0.0:
                     return 0
-                got = _spin_recv(sock, min(spin_s, timeout_s)) if spin_s > 0.0 else None
+                got = recv_polling(sock, min(spin_s, timeout_s)) if spin_s > 0.0 else None
                 if got is None:
                     if not select.select((sock,), (), (), timeout_s)[0]:
                         return 0

@@ -16,26 +16,14 @@ import time
 
 from companion.link.codec import MavlinkCodec, build_message
 from companion.scenario.models import load_scenario
+from sim_bridge.lockstep_client import position_interval_command
 from sim_bridge.session import SessionConfig, SitlSession
 
 
 def gauge(frames: int = 5000) -> dict[str, float]:
     s = SitlSession(load_scenario("paper"), SessionConfig(), n_links=1, lockstep_link=0)
     peer = MavlinkCodec(system_id=255, component_id=190)
-    ask = build_message(
-        "COMMAND_LONG",
-        target_system=1,
-        target_component=1,
-        command=511,  # SET_MESSAGE_INTERVAL: LOCAL_POSITION_NED at 50 Hz
-        confirmation=0,
-        param1=32.0,
-        param2=20_000.0,
-        param3=0.0,
-        param4=0.0,
-        param5=0.0,
-        param6=0.0,
-        param7=0.0,
-    )
+    ask = position_interval_command(1, 1, 50.0)  # LOCAL_POSITION_NED at 50 Hz
     s.receive(0, peer.send(ask))
     s.advance(0.02)
     s.outgoing()

@@ -24,10 +24,11 @@ from __future__ import annotations
 
 import asyncio
 import selectors
+import socket
 import time
 from typing import Any
 
-__all__ = ["BusyPollSelector", "new_event_loop"]
+__all__ = ["BusyPollSelector", "new_event_loop", "recv_polling"]
 
 _Base: Any = selectors.DefaultSelector
 
@@ -73,3 +74,18 @@ def new_event_loop(busy_poll_us: float = 0.0) -> asyncio.AbstractEventLoop:
     if busy_poll_us == 0:
         return asyncio.new_event_loop()
     return asyncio.SelectorEventLoop(BusyPollSelector(busy_poll_us * 1e-6))
+
+
+def recv_polling(sock: socket.socket, spin_s: float) -> tuple[bytes, Any] | None:
+    """A datagram from the non-blocking ``sock`` if one arrives within ``spin_s`` of wall
+    time, polling ``recvfrom`` meanwhile (a bounded busy wait); None if none did. The
+    callers then sleep in ``select`` for what is left of their own timeout."""
+    clock = time.perf_counter
+    end = clock() + spin_s
+    recv = sock.recvfrom
+    while True:
+        try:
+            return recv(65535)
+        except BlockingIOError:
+            if clock() >= end:
+                return None

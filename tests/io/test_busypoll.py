@@ -136,3 +136,19 @@ def test_the_configuration_field_is_validated():
     assert CompanionConfig.model_validate({"link": {"busy_poll_us": 500}}).link.busy_poll_us == 500
     with pytest.raises(ValueError, match="busy_poll_us"):
         CompanionConfig.model_validate({"link": {"busy_poll_us": -1}})
+
+
+def test_recv_polling_returns_a_datagram_or_none_after_the_spin():
+    from companion.io.busypoll import recv_polling
+
+    a, b = _pair()
+    try:
+        t0 = time.perf_counter()
+        assert recv_polling(b, 0.02) is None
+        assert time.perf_counter() - t0 >= 0.02
+        a.sendto(b"z", b.getsockname())
+        data, addr = recv_polling(b, 1.0) or (b"", None)
+        assert (data, addr) == (b"z", a.getsockname())
+    finally:
+        a.close()
+        b.close()

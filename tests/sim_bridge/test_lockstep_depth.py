@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from companion.link.codec import MavlinkCodec, build_message
 from companion.scenario.models import load_scenario
-from sim_bridge.lockstep_client import LockstepClient
+from sim_bridge.lockstep_client import LockstepClient, position_interval_command
 from sim_bridge.server import ServerConfig
 from sim_bridge.session import SessionConfig, SitlSession
 from tests.sim_bridge.test_sitl_udp import lockstep_run, run_server
@@ -23,20 +23,7 @@ PAPER = load_scenario("paper")
 def _session(depth: int) -> SitlSession:
     s = SitlSession(PAPER, SessionConfig(), n_links=1, lockstep_link=0, lockstep_depth=depth)
     peer = MavlinkCodec(system_id=255, component_id=190)
-    ask = build_message(
-        "COMMAND_LONG",
-        target_system=1,
-        target_component=1,
-        command=511,
-        confirmation=0,
-        param1=32.0,
-        param2=20_000.0,
-        param3=0.0,
-        param4=0.0,
-        param5=0.0,
-        param6=0.0,
-        param7=0.0,
-    )
+    ask = position_interval_command(1, 1, 50.0)
     s.receive(0, peer.send(ask))  # LOCAL_POSITION_NED at 50 Hz
     s.engage_lockstep()
     return s
