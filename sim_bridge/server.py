@@ -12,7 +12,8 @@ Pacing:
 
 * **real time** (default) and **``speed`` N**: frame k is computed when the wall clock
   reaches ``k * frame_s / N`` after start, so simulated time runs N times faster than the
-  wall clock (a late frame is not skipped: the simulation catches up, frames never drop);
+  wall clock (a late frame is not skipped: the simulation catches up, frames never drop,
+  and the links are read between the frames it catches up with);
 * **lockstep**: simulated time advances only as fast as the companion answers. The
   handshake: every LOCAL_POSITION_NED carries ``time_boot_ms``; the companion answers each
   one with a message stamped with that ``time_boot_ms`` (normally the
@@ -416,6 +417,13 @@ async def serve(
                                 await asyncio.wait_for(stop.wait(), delay)
                             if stop.is_set():
                                 break
+                        else:
+                            # catching up (the process was starved): still the event loop's
+                            # turn every frame, so what arrived meanwhile is read as the
+                            # frames go, as PX4's MAVLink thread would go on reading; else a
+                            # stall of 1 s of simulated time would look like a silent peer
+                            # (PX4's offboard loss) though its setpoints kept coming
+                            await asyncio.sleep(0)
                     take_in()
                     sess.advance(sess.t_s + config.frame_s)
                     stats.frames += 1
