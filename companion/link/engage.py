@@ -22,7 +22,7 @@ States (:class:`EngageState`) and transitions::
     HELD -- HEARTBEAT shows the companion's mode again, armed, IN_AIR --> ENGAGED
     HELD, FAILED -- resume() --> WAITING_READY (the sequence runs again, mode request included)
     any step -- DENIED / FAILED / UNSUPPORTED, retries spent, takeoff timeout --> FAILED
-    any state but HELD/FAILED -- autopilot HEARTBEAT lost --> DISCOVERING
+    any state but HELD/FAILED -- autopilot lost (silent for link_timeout_s) --> DISCOVERING
 
 Rules this file keeps:
 
@@ -84,7 +84,7 @@ from pydantic import Field, field_validator
 
 from companion.config import StrictModel
 from companion.link.codec import MavMessage, build_message, dialect, message_names
-from companion.link.vehicle import AutopilotKind, Part, VehicleTracker
+from companion.link.vehicle import AutopilotKind, VehicleTracker
 from companion.planner.types import Setpoint, SetpointMode
 
 __all__ = [
@@ -211,7 +211,9 @@ class EngageConfig(StrictModel):
     telemetry_retry_s: float = Field(5.0, gt=0, description="re-ask an unanswered stream, s")
     telemetry_stale_periods: float = Field(5.0, ge=1, description="stream stopped after, periods")
     telemetry_stale_min_s: float = Field(2.0, gt=0, description="stream stopped after, s")
-    link_timeout_s: float = Field(3.0, gt=0, description="autopilot HEARTBEAT lost after, s")
+    link_timeout_s: float = Field(
+        3.0, gt=0, description="autopilot lost after this long with nothing from it, s"
+    )
     pre_stream_s: float = Field(1.0, ge=0, description="PX4: setpoints before OFFBOARD, s")
     px4_keepalive_in_held: bool = Field(
         True, description="PX4, HELD: keep BRAKE_HOLD setpoints flowing (proof of life only)"
@@ -527,7 +529,7 @@ class Engagement:
     def _step(self, now_s: float) -> None:
         v = self.vehicle
         s = self.state
-        link_fresh = v.age_s(Part.HEARTBEAT, now_s) <= self.config.link_timeout_s
+        link_fresh = v.link_age_s(now_s) <= self.config.link_timeout_s
         if s is EngageState.DISCOVERING:
             if v.known and link_fresh:
                 if v.kind is AutopilotKind.UNKNOWN:
@@ -543,7 +545,7 @@ class Engagement:
             return
         if not self._link_ok:  # the link is back (HELD, FAILED): ask for telemetry again
             self._link_ok = True
-            self._event(now_s, "autopilot HEARTBEAT back")
+            self._event(now_s, "autopilot link back")
             self._request_telemetry(now_s)
         self._telemetry_watchdog(now_s)
         if v.armed:
@@ -591,12 +593,13 @@ class Engagement:
         self._queue.clear()
         for st in self._streams.values():
             st.acked = st.refused = st.queued = False
+        lost = f"autopilot link lost (nothing from it for {self.config.link_timeout_s:g} s)"
         if self.state is EngageState.ENGAGED:
-            self._goto(EngageState.HELD, now_s, "autopilot HEARTBEAT lost while engaged")
+            self._goto(EngageState.HELD, now_s, f"{lost} while engaged")
         elif self.state in (EngageState.HELD, EngageState.FAILED):
-            self._event(now_s, "autopilot HEARTBEAT lost")
+            self._event(now_s, lost)
         else:
-            self._goto(EngageState.DISCOVERING, now_s, "autopilot HEARTBEAT lost")
+            self._goto(EngageState.DISCOVERING, now_s, lost)
 
     def _taken_over(self, now_s: float) -> bool:
         v = self.vehicle

@@ -271,6 +271,7 @@ class VehicleTracker:
         self.ignored = 0
         self._rx: dict[Part, float] = {}
         self._rx_by_name: dict[str, float] = {}
+        self._rx_any: float | None = None  # the last message of any kind from the autopilot
 
     # -------------------------------------------------------------- queries
     @property
@@ -286,6 +287,14 @@ class VehicleTracker:
     def message_age_s(self, name: str, now_s: float) -> float:
         """Seconds since a message of type ``name`` last came from the autopilot (inf: never)."""
         t = self._rx_by_name.get(name)
+        return math.inf if t is None else now_s - t
+
+    def link_age_s(self, now_s: float) -> float:
+        """Seconds since anything (a HEARTBEAT or any other message) last came from the
+        autopilot (inf: never). The link's liveness: after an outage the first message back
+        proves the link is back, while the next HEARTBEAT may be up to a second away (a 2 s
+        outage leaves a HEARTBEAT gap of about 3 s, the default link timeout)."""
+        t = self._rx_any
         return math.inf if t is None else now_s - t
 
     def fresh(self, part: Part, now_s: float) -> bool:
@@ -371,6 +380,7 @@ class VehicleTracker:
         if self.system_id is None or src != (self.system_id, self.component_id):
             self.ignored += 1
             return
+        self._rx_any = now_s
         handler = self._HANDLERS.get(name)
         if handler is None:
             return

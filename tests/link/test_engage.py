@@ -592,13 +592,49 @@ def test_link_loss_while_engaged_holds_and_comes_back():
     lp.run_until(lambda: lp.eng.engaged, 40.0)
     lost[0] = True
     lp.run_until(lambda: lp.eng.state is S.HELD, 4.0)
-    assert "HEARTBEAT lost" in lp.eng.reason
+    assert "link lost (nothing from it for 3 s)" in lp.eng.reason
     assert not lp.eng.should_stream()
     n_req = len(lp.sent("COMMAND_LONG", 511))
     lost[0] = False
     # still in GUIDED, armed, in the air: the companion follows the vehicle's mode again
     lp.run_until(lambda: lp.eng.engaged, 3.0)
     assert len(lp.sent("COMMAND_LONG", 511)) > n_req  # telemetry asked for again
+
+
+def test_outage_shorter_than_the_link_timeout_keeps_the_link():
+    """A 2 s outage just after a HEARTBEAT, and the first HEARTBEAT after it lost too: the
+    HEARTBEAT gap (4 s) is over the 3 s link timeout, yet the link is back from the first
+    position on and the machine stays engaged (judged by the HEARTBEAT alone, it would have
+    held). A 2 s outage alone leaves a gap of up to 3 s and more with 1 Hz heartbeats."""
+    cut: list[float] = []  # [start, end] of the outage, then the end of the HEARTBEAT gap
+
+    def drop(direction: str, msg: MavMessage) -> bool:
+        if direction != "down" or not cut:
+            return False
+        start, end, hb_end = cut
+        if start <= lp.t < end:
+            return True
+        return msg.get_type() == "HEARTBEAT" and lp.t < hb_end
+
+    lp = px4(drop=drop)
+    lp.run_until(lambda: lp.eng.engaged, 40.0)
+
+    def heartbeats() -> int:
+        return sum(m.get_type() == "HEARTBEAT" for m in lp.down)
+
+    n = heartbeats()
+    lp.run_until(lambda: heartbeats() > n, 2.0)  # the outage starts just after one
+    cut.extend((lp.t, lp.t + 2.0, lp.t + 3.5))
+    n = heartbeats()
+    lp.run(4.5)
+    assert heartbeats() > n  # they came back after the gap
+    assert lp.eng.engaged
+    assert S.HELD not in lp.states
+    assert not any("link lost" in e.text for e in lp.eng.events)
+    # the same outage but nothing comes back for 3 s: lost
+    cut[:] = (lp.t, lp.t + 3.5, lp.t + 3.5)
+    lp.run_until(lambda: lp.eng.state is S.HELD, 3.3)
+    assert "link lost" in lp.eng.reason
 
 
 def test_link_loss_before_engagement_starts_over():
