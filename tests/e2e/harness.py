@@ -8,13 +8,15 @@ pty), obstacles over a Mosquitto the test starts (``tests/mqtt_broker.py``).
 
 :class:`UdpRelay` sits between sim-bridge and the companion (127.0.0.1 only), forwards both
 ways, decodes what passes for the test to look at, and can drop the vehicle->companion
-direction on demand (a telemetry outage).
+direction on demand (a telemetry outage). It stands in for a wire, so it must not pause:
+while it runs, the test process's garbage collector is off (see :class:`UdpRelay`).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import signal
@@ -203,6 +205,7 @@ class RelayLog:
     setpoints: list[Seen] = field(default_factory=list)  # companion -> vehicle
     positions: list[Seen] = field(default_factory=list)  # vehicle -> companion (all, dropped too)
     heartbeats: list[Seen] = field(default_factory=list)  # the vehicle's
+    texts: list[Seen] = field(default_factory=list)  # the vehicle's STATUSTEXT (dropped too)
     dropped_datagrams: int = 0
     forwarded_up: int = 0
     forwarded_down: int = 0
@@ -221,7 +224,13 @@ class _Side(asyncio.DatagramProtocol):
 
 class UdpRelay:
     """sim-bridge (``udpout`` to :attr:`port`) <-> relay <-> the companion (``udpin`` on
-    ``companion_port``). Set :attr:`drop_downlink` to drop vehicle->companion datagrams."""
+    ``companion_port``). Set :attr:`drop_downlink` to drop vehicle->companion datagrams.
+
+    While it runs, the garbage collector of the test process (where the relay runs) is off:
+    a full collection of pytest's heap took up to 190 ms on the 2-core machine, and a wire
+    that stops for that long is, against sim-bridge at ``--speed 4``, most of PX4's 1 s
+    offboard-loss timeout (CI saw the vehicle fail over to RTL that way, mid-test).
+    """
 
     def __init__(self, companion_port: int) -> None:
         self.companion = (HOST, companion_port)
@@ -233,15 +242,23 @@ class UdpRelay:
         self._vehicle_side: asyncio.DatagramTransport | None = None
         self._companion_side: asyncio.DatagramTransport | None = None
         self.port = 0
+        self._gc_was_enabled = True
 
     async def __aenter__(self) -> Self:
         loop = asyncio.get_running_loop()
-        self._vehicle_side, _ = await loop.create_datagram_endpoint(
-            lambda: _Side(self._from_vehicle), local_addr=(HOST, 0)
-        )
-        self._companion_side, _ = await loop.create_datagram_endpoint(
-            lambda: _Side(self._from_companion), local_addr=(HOST, 0)
-        )
+        self._gc_was_enabled = gc.isenabled()
+        gc.collect()
+        gc.disable()
+        try:
+            self._vehicle_side, _ = await loop.create_datagram_endpoint(
+                lambda: _Side(self._from_vehicle), local_addr=(HOST, 0)
+            )
+            self._companion_side, _ = await loop.create_datagram_endpoint(
+                lambda: _Side(self._from_companion), local_addr=(HOST, 0)
+            )
+        except BaseException:
+            await self.__aexit__()
+            raise
         self.port = int(self._vehicle_side.get_extra_info("sockname")[1])
         return self
 
@@ -249,6 +266,8 @@ class UdpRelay:
         for t in (self._vehicle_side, self._companion_side):
             if t is not None:
                 t.close()
+        if self._gc_was_enabled:
+            gc.enable()
 
     def _from_vehicle(self, data: bytes, addr: Any) -> None:
         self._vehicle_addr = addr
@@ -259,6 +278,8 @@ class UdpRelay:
                 self.log.positions.append(Seen(now, msg))
             elif name == "HEARTBEAT" and msg.get_srcComponent() == 1:
                 self.log.heartbeats.append(Seen(now, msg))
+            elif name == "STATUSTEXT":
+                self.log.texts.append(Seen(now, msg))
         if self.drop_downlink:
             self.log.dropped_datagrams += 1
             return
@@ -277,6 +298,39 @@ class UdpRelay:
 
 
 # ---------------------------------------------------------------------------- reading
+def log_until(text: str, until_s: float) -> str:
+    """The lines of a companion log (``%(asctime)s`` first) stamped before ``until_s``
+    (epoch s, this machine's time zone, as the log was written)."""
+    out = []
+    for line in text.splitlines():
+        try:
+            local = time.strptime(line[:19], "%Y-%m-%d %H:%M:%S")
+            stamp = time.mktime(local) + int(line[20:23]) / 1000.0
+        except ValueError:
+            continue  # a traceback's continuation line: dropped with its record
+        if stamp < until_s:
+            out.append(line)
+    return "\n".join(out)
+
+
+def flight_story(companion_log: str, relay: RelayLog, t0: float) -> str:
+    """What happened, for a failing assertion's message: the companion's warnings and
+    engagement events, the vehicle's STATUSTEXTs and mode changes (as the relay saw them),
+    with times relative to ``t0`` where the relay gives them."""
+    lines = [
+        ln[11:]
+        for ln in companion_log.splitlines()
+        if " WARNING " in ln or " ERROR " in ln or "engage:" in ln or "cleared" in ln
+    ]
+    lines += [f"vehicle {s.wall_s - t0:+.3f} s: {s.msg.text}" for s in relay.texts]
+    mode = None
+    for h in relay.heartbeats:
+        if h.msg.custom_mode != mode:
+            mode = h.msg.custom_mode
+            lines.append(f"vehicle {h.wall_s - t0:+.3f} s: custom_mode {mode}")
+    return "\n".join(lines[-60:])
+
+
 def is_brake(sp: Any) -> bool:
     return (
         int(sp.type_mask) == BRAKE_HOLD_TYPE_MASK

@@ -24,8 +24,10 @@ from companion.settings import FailsafeConfig
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,
+    flight_story,
     hspeed,
     is_brake,
+    log_until,
     read_tlog,
     reaped,
     start_companion,
@@ -83,10 +85,15 @@ async def test_telemetry_outage_brakes_holds_and_resumes(tmp_path):
             code = stop_process(comp)
     assert code == 0, (tmp_path / "companion.log").read_text()[-3000:]
     companion_log = (tmp_path / "companion.log").read_text()
-    assert "HEARTBEAT lost" not in companion_log  # 2 s is under the 3 s link timeout
-    # the failsafe is logged once when it starts and once when it ends
-    assert companion_log.count("position telemetry stale") == 1
-    assert companion_log.count("stale_position cleared: planning again") == 1
+    story = flight_story(companion_log, log, t_cut)
+    # the link is judged by anything from the autopilot: 2 s of silence is under its 3 s
+    # timeout, though the HEARTBEAT gap (1 Hz) may be over it (tests/link/test_engage.py)
+    assert "link lost" not in companion_log, story
+    # the failsafe is logged once when it starts and once when it ends (until the vehicle
+    # stops for good: the companion may see that too before it is stopped itself)
+    flight_log = log_until(companion_log, t_end)
+    assert flight_log.count("position telemetry stale") == 1, story
+    assert flight_log.count("stale_position cleared: planning again") == 1, story
 
     sps = log.setpoints
     during = [s for s in sps if t_cut <= s.wall_s < t_back]
@@ -101,29 +108,31 @@ async def test_telemetry_outage_brakes_holds_and_resumes(tmp_path):
     print(f"outage: first brake {first_brake - t_cut:.3f} s after the cut, {len(during)} setpoints")
     # the watchdog keeps them flowing at its minimum rate (PX4 must not time offboard out)
     span = t_back - braked_by
-    assert len(late) >= 0.6 * span / WATCHDOG_S
+    assert len(late) >= 0.6 * span / WATCHDOG_S, story
 
     # the vehicle (positions the relay saw and dropped) came to a standstill and held
     cut = [p for p in log.positions if t_cut <= p.wall_s < t_back]
     assert cut
     assert hspeed(cut[0].msg) > 1.0  # it was flying when the telemetry stopped
     hold = [p.msg for p in cut if p.wall_s >= t_back - 0.5]
-    assert max(hspeed(m) for m in hold) < 0.3
-    assert max(abs(m.vz) for m in hold) < 0.3
+    assert max(hspeed(m) for m in hold) < 0.3, story
+    assert max(abs(m.vz) for m in hold) < 0.3, story
     drift = max(abs(hold[-1].x - m.x) + abs(hold[-1].y - m.y) for m in hold)
-    assert drift < 0.5
+    assert drift < 0.5, story
 
     # telemetry back: the planner's setpoints again, along the path (+x), and progress
     after = [s for s in sps if t_back + 0.5 <= s.wall_s < t_end]
     assert after
-    assert not [s.wall_s - t_back for s in after if is_brake(s.msg)]
-    assert max(s.msg.vx for s in after) > 1.5
+    assert not [s.wall_s - t_back for s in after if is_brake(s.msg)], story
+    assert max(s.msg.vx for s in after) > 1.5, story
     x_hold = hold[-1].x
     later = [p.msg for p in log.positions if t_back <= p.wall_s < t_end]
-    assert later[-1].x > x_hold + 3.0
+    assert later[-1].x > x_hold + 3.0, story
     assert max(hspeed(m) for m in later) > 1.5
     # still engaged: OFFBOARD to the end (no takeover, no offboard-loss failsafe)
-    assert all(h.msg.custom_mode == PX4_OFFBOARD for h in log.heartbeats if h.wall_s >= t_cut)
+    assert all(h.msg.custom_mode == PX4_OFFBOARD for h in log.heartbeats if h.wall_s >= t_cut), (
+        story
+    )
 
     # the companion's own record shows the same: a 2 s gap in positions, brakes in it
     records, st, undecoded = read_tlog(tlog)
