@@ -160,11 +160,35 @@ class ServiceRun:
     task: asyncio.Task[Any]
 
 
+_gc_pauses = [0]  # pause_gc() calls not yet resumed (they nest: a relay in a service)
+_gc_was_enabled = [True]
+
+
+def pause_gc() -> None:
+    """The test process's garbage collector off (after one collection now), until as many
+    :func:`resume_gc` calls. What runs inside the test process stands in for a wire or a
+    daemon in its own process: a full collection of pytest's heap takes up to 190 ms on the
+    2-core machine, most of PX4's 1 s offboard-loss timeout at ``--speed 4``."""
+    if _gc_pauses[0] == 0:
+        _gc_was_enabled[0] = gc.isenabled()
+        gc.collect()
+        gc.disable()
+    _gc_pauses[0] += 1
+
+
+def resume_gc() -> None:
+    _gc_pauses[0] -= 1
+    if _gc_pauses[0] == 0 and _gc_was_enabled[0]:
+        gc.enable()
+
+
 @contextlib.asynccontextmanager
 async def running_service(cfg: Path, port: int | None = None) -> AsyncIterator[ServiceRun]:
-    """The daemon as a task of this event loop; stopped (as by SIGTERM) when the block ends."""
+    """The daemon as a task of this event loop; stopped (as by SIGTERM) when the block ends.
+    The test process's garbage collector is off meanwhile (:func:`pause_gc`)."""
     service = CompanionService(load_companion_config(cfg, environ={}))
     stop = asyncio.Event()
+    pause_gc()
     task = asyncio.create_task(service.run(stop), name="companion under test")
     run = ServiceRun(service, stop, task)
     try:
@@ -178,7 +202,10 @@ async def running_service(cfg: Path, port: int | None = None) -> AsyncIterator[S
         yield run
     finally:
         stop.set()
-        await asyncio.wait_for(task, 15)
+        try:
+            await asyncio.wait_for(task, 15)
+        finally:
+            resume_gc()
 
 
 async def wait_for(
@@ -226,10 +253,10 @@ class UdpRelay:
     """sim-bridge (``udpout`` to :attr:`port`) <-> relay <-> the companion (``udpin`` on
     ``companion_port``). Set :attr:`drop_downlink` to drop vehicle->companion datagrams.
 
-    While it runs, the garbage collector of the test process (where the relay runs) is off:
-    a full collection of pytest's heap took up to 190 ms on the 2-core machine, and a wire
-    that stops for that long is, against sim-bridge at ``--speed 4``, most of PX4's 1 s
-    offboard-loss timeout (CI saw the vehicle fail over to RTL that way, mid-test).
+    While it runs, the garbage collector of the test process (where the relay runs) is off
+    (:func:`pause_gc`): a wire that stops for a collection of pytest's heap is, against
+    sim-bridge at ``--speed 4``, most of PX4's 1 s offboard-loss timeout (CI saw the vehicle
+    fail over to RTL that way, mid-test).
     """
 
     def __init__(self, companion_port: int) -> None:
@@ -242,13 +269,12 @@ class UdpRelay:
         self._vehicle_side: asyncio.DatagramTransport | None = None
         self._companion_side: asyncio.DatagramTransport | None = None
         self.port = 0
-        self._gc_was_enabled = True
+        self._gc_paused = False
 
     async def __aenter__(self) -> Self:
         loop = asyncio.get_running_loop()
-        self._gc_was_enabled = gc.isenabled()
-        gc.collect()
-        gc.disable()
+        pause_gc()
+        self._gc_paused = True
         try:
             self._vehicle_side, _ = await loop.create_datagram_endpoint(
                 lambda: _Side(self._from_vehicle), local_addr=(HOST, 0)
@@ -266,8 +292,9 @@ class UdpRelay:
         for t in (self._vehicle_side, self._companion_side):
             if t is not None:
                 t.close()
-        if self._gc_was_enabled:
-            gc.enable()
+        if self._gc_paused:
+            self._gc_paused = False
+            resume_gc()
 
     def _from_vehicle(self, data: bytes, addr: Any) -> None:
         self._vehicle_addr = addr
