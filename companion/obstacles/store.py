@@ -175,21 +175,36 @@ def _check_ttl(name: str, ttl: float) -> float:
     return float(ttl)
 
 
-def _as_obstacles(obstacles: ObstacleSet | Iterable[Obstacle]) -> list[Obstacle]:
-    if isinstance(obstacles, ObstacleSet):
-        centres = obstacles.center_ned_m.tolist()
-        vels = obstacles.velocity_ned_mps.tolist()
-        return [
-            Obstacle(oid, tuple(c), r, tuple(v), h)
-            for oid, c, v, r, h in zip(
-                obstacles.ids,
-                centres,
-                vels,
-                obstacles.radius_m.tolist(),
-                obstacles.half_height_m.tolist(),
-                strict=True,
-            )
-        ]
+def _entries_of_set(
+    source: str, scan: str | None, obs: ObstacleSet, now: float, ttls: list[float]
+) -> list[_Entry | None]:
+    """:meth:`ObstacleStore._entry` for every obstacle of a set (None: refused), the value
+    checks done on the arrays at once: a feed's 100 obstacles in about a fifth of the time
+    of one by one (the MQTT payload is applied on the control loop's thread)."""
+    c, v = obs.center_ned_m, obs.velocity_ned_mps
+    r, h = obs.radius_m, obs.half_height_m
+    with np.errstate(invalid="ignore"):  # NaN compares false: refused, as one by one
+        ok = (
+            (np.abs(c) <= MAX_ABS_COORD_M).all(axis=1)
+            & (np.abs(v) <= _MAX_ABS_SPEED_MPS).all(axis=1)
+            & (r > 0.0)
+            & (r <= _MAX_RADIUS_M)
+            & (h >= 0.0)
+            & (h <= _MAX_HALF_HEIGHT_M)
+        ).tolist()
+    out: list[_Entry | None] = []
+    append, match = out.append, _ID_RE.match
+    for oid, good, cc, vv, rr, hh, ttl in zip(
+        obs.ids, ok, c.tolist(), v.tolist(), r.tolist(), h.tolist(), ttls, strict=True
+    ):
+        if good and isinstance(oid, str) and match(oid) is not None:
+            append(_Entry(source, scan, tuple(cc), tuple(vv), rr, hh, now, now + ttl))
+        else:
+            append(None)
+    return out
+
+
+def _as_obstacles(obstacles: Iterable[Obstacle]) -> list[Obstacle]:
     out = list(obstacles)
     for o in out:
         if not isinstance(o, Obstacle):
@@ -288,22 +303,30 @@ class ObstacleStore:
         if not isinstance(source, str) or not source:
             raise ObstacleStoreError(f"source = {source!r}: must be a non-empty string")
         now = _check_time("now_s", now_s)
-        obs = _as_obstacles(obstacles)
-        ttls = self._ttls(ttl_s, len(obs))
+        if isinstance(obstacles, ObstacleSet):  # the feeds' case: checked as arrays
+            ids: Sequence[object] = obstacles.ids
+            ttls = self._ttls(ttl_s, len(ids))
+            entries = _entries_of_set(source, scan, obstacles, now, ttls)
+        else:
+            obs = _as_obstacles(obstacles)
+            ids = [ob.id for ob in obs]
+            ttls = self._ttls(ttl_s, len(obs))
+            entries = [
+                self._entry(source, scan, ob, now, now + ttl)
+                for ob, ttl in zip(obs, ttls, strict=True)
+            ]
         st = self._source(source)
         st.updates += 1
         st.last_update_s = now
         seen: set[str] = set()
         taken = 0
-        for ob, ttl in zip(obs, ttls, strict=True):
-            oid = ob.id
+        for oid, entry in zip(ids, entries, strict=True):
             if oid in self._static:
                 st.static_shadowed += 1
                 continue
             if not isinstance(oid, str) or oid in seen:
                 st.rejected += 1
                 continue
-            entry = self._entry(source, scan, ob, now, now + ttl)
             old = self._dynamic.get(oid)
             if entry is None or (old is not None and now < old.updated_s):
                 st.rejected += 1

@@ -288,3 +288,62 @@ def test_random_sequences_keep_the_invariants(ops, bound, statics) -> None:
             if not oid.startswith("static"):
                 assert now - last_written[oid] < 3.0 + 1e-9
         assert snap is s.snapshot(now)  # unchanged: the cached object
+
+
+wild = st.one_of(finite, anyfloat, st.sampled_from([1e6, -1e6, 1e6 + 1, 1e3, 1e3 + 1e-9, 0.0]))
+wild_obstacles = st.builds(
+    Obstacle,
+    st.one_of(ids, st.sampled_from(["", "ctl\x00", "x" * 65, "static0"])),
+    st.tuples(wild, wild, wild),
+    st.one_of(st.floats(0.01, 10.0), wild),
+    st.tuples(wild, wild, wild),
+    st.one_of(st.floats(0.0, 5.0), wild, st.just(1e4), st.just(1e4 + 1)),
+)
+
+
+def as_set(obs: list[Obstacle]) -> ObstacleSet:
+    n = len(obs)
+    return ObstacleSet(
+        tuple(o.id for o in obs),
+        np.array([o.center_ned_m for o in obs], dtype=np.float64).reshape(n, 3),
+        np.array([o.velocity_ned_mps for o in obs], dtype=np.float64).reshape(n, 3),
+        np.array([o.radius_m for o in obs], dtype=np.float64).reshape(n),
+        np.array([o.half_height_m for o in obs], dtype=np.float64).reshape(n),
+    )
+
+
+@settings(max_examples=200)
+@given(
+    batches=st.lists(
+        st.tuples(
+            st.lists(wild_obstacles, max_size=8),
+            st.floats(0.0, 1.0),
+            st.one_of(st.none(), st.sampled_from(["s1", "s2"])),
+        ),
+        max_size=12,
+    )
+)
+def test_a_set_is_taken_exactly_as_the_same_obstacles_one_by_one(batches) -> None:
+    """The array checks of an ObstacleSet (the feeds' fast path) refuse and keep exactly
+    what the one-by-one checks of the same Obstacle values do: same counts, same store."""
+    one, arrays = store(max_obstacles=6), store(max_obstacles=6)
+    for s in (one, arrays):
+        s.set_static([Obstacle("static0", (0.0, 0.0, 0.0), 1.0)])
+    now = 0.0
+    for obs, dt, scan in batches:
+        now += dt
+        ttls = [0.5 + 0.1 * i for i in range(len(obs))]
+        taken = one.upsert("m", obs, now, ttl_s=ttls, scan=scan)
+        assert arrays.upsert("m", as_set(obs), now, ttl_s=ttls, scan=scan) == taken
+        assert arrays.source_stats("m") == one.source_stats("m")
+        a, b = one.snapshot(now), arrays.snapshot(now)
+        assert a.ids == b.ids
+        for x, y in (
+            (a.center_ned_m, b.center_ned_m),
+            (a.velocity_ned_mps, b.velocity_ned_mps),
+            (a.radius_m, b.radius_m),
+            (a.half_height_m, b.half_height_m),
+        ):
+            np.testing.assert_array_equal(x, y)
+        one.expire(now + 0.3)
+        arrays.expire(now + 0.3)
