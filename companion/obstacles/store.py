@@ -96,6 +96,9 @@ _MAX_ABS_SPEED_MPS: Final = 1.0e3
 _MAX_RADIUS_M: Final = 1.0e3
 _MAX_HALF_HEIGHT_M: Final = 1.0e4
 _MAX_TTL_S: Final = 1.0e6
+#: from this many obstacles on, an ObstacleSet's values are checked as arrays (below it
+#: numpy's per-call overhead makes one by one faster: 5 us for one obstacle, 16 us as arrays)
+_ARRAY_CHECKS_FROM: Final = 8
 _ID_RE: Final = re.compile(r"^[^\x00-\x1f\x7f-\x9f]{1,64}$")
 
 Vec3 = tuple[float, float, float]
@@ -204,7 +207,19 @@ def _entries_of_set(
     return out
 
 
-def _as_obstacles(obstacles: Iterable[Obstacle]) -> list[Obstacle]:
+def _as_obstacles(obstacles: ObstacleSet | Iterable[Obstacle]) -> list[Obstacle]:
+    if isinstance(obstacles, ObstacleSet):
+        return [
+            Obstacle(oid, tuple(c), r, tuple(v), h)
+            for oid, c, v, r, h in zip(
+                obstacles.ids,
+                obstacles.center_ned_m.tolist(),
+                obstacles.velocity_ned_mps.tolist(),
+                obstacles.radius_m.tolist(),
+                obstacles.half_height_m.tolist(),
+                strict=True,
+            )
+        ]
     out = list(obstacles)
     for o in out:
         if not isinstance(o, Obstacle):
@@ -303,8 +318,8 @@ class ObstacleStore:
         if not isinstance(source, str) or not source:
             raise ObstacleStoreError(f"source = {source!r}: must be a non-empty string")
         now = _check_time("now_s", now_s)
-        if isinstance(obstacles, ObstacleSet):  # the feeds' case: checked as arrays
-            ids: Sequence[object] = obstacles.ids
+        if isinstance(obstacles, ObstacleSet) and obstacles.count >= _ARRAY_CHECKS_FROM:
+            ids: Sequence[object] = obstacles.ids  # a feed's snapshot: checked as arrays
             ttls = self._ttls(ttl_s, len(ids))
             entries = _entries_of_set(source, scan, obstacles, now, ttls)
         else:

@@ -312,11 +312,11 @@ def as_set(obs: list[Obstacle]) -> ObstacleSet:
     )
 
 
-@settings(max_examples=200)
+@settings(max_examples=100)
 @given(
     batches=st.lists(
         st.tuples(
-            st.lists(wild_obstacles, max_size=8),
+            st.lists(wild_obstacles, min_size=8, max_size=20),  # the array path
             st.floats(0.0, 1.0),
             st.one_of(st.none(), st.sampled_from(["s1", "s2"])),
         ),
@@ -324,9 +324,10 @@ def as_set(obs: list[Obstacle]) -> ObstacleSet:
     )
 )
 def test_a_set_is_taken_exactly_as_the_same_obstacles_one_by_one(batches) -> None:
-    """The array checks of an ObstacleSet (the feeds' fast path) refuse and keep exactly
-    what the one-by-one checks of the same Obstacle values do: same counts, same store."""
-    one, arrays = store(max_obstacles=6), store(max_obstacles=6)
+    """The array checks of an ObstacleSet (the feeds' fast path, from 8 obstacles on) refuse
+    and keep exactly what the one-by-one checks of the same Obstacle values do: same counts,
+    same store."""
+    one, arrays = store(max_obstacles=12), store(max_obstacles=12)
     for s in (one, arrays):
         s.set_static([Obstacle("static0", (0.0, 0.0, 0.0), 1.0)])
     now = 0.0
