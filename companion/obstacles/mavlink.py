@@ -436,10 +436,13 @@ class MavlinkObstacleParser:
         ids: list[str] = []
         centres: list[Vec3] = []
         radii: list[float] = []
-        for j, d_raw in enumerate(distances):
-            d_cm = _int(d_raw)
-            if d_cm in (UINT16_MAX, hi + 1) or not lo <= d_cm <= hi:
-                continue
+        if any(isinstance(d, bool) or not isinstance(d, int) for d in distances):
+            raise _bad("non_numeric")
+        no_obstacle = (UINT16_MAX, hi + 1)
+        # 72 sectors, most of them empty: the ones in range picked in one pass
+        for j, d_cm in [
+            (j, d) for j, d in enumerate(distances) if lo <= d <= hi and d not in no_obstacle
+        ]:
             d = d_cm / 100.0
             if cfg.sector_radius == "wedge":
                 r = min(max(d * s / (1.0 - s), cfg.sector_radius_m), cfg.sector_max_radius_m)

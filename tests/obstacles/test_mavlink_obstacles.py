@@ -246,6 +246,12 @@ def test_sectors_bad_headers_and_frames() -> None:
         "bad_increment": 2, "non_finite": 2, "bad_range_limits": 1,
     }  # fmt: skip
     assert parser.stats.ignored == {"no_pose": 1, "frame": 1}
+    # a reading that is not an integer (a bool, a float), wherever it is: the scan is refused
+    for bad in (True, 150.0):
+        m = od()
+        m.distances = [*[65535] * 70, bad, 100]
+        assert parser.parse(m, pose=pose) is None
+    assert parser.stats.bad["non_numeric"] == 2
     # increment_f wins over increment; angle_offset turns element 0
     u = parser.parse(od(inc=5, inc_f=1.0, offset=90.0, frame=1), pose=pose)
     assert u is not None
