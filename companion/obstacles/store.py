@@ -504,10 +504,20 @@ class ObstacleStore:
         entries = [*self._static.items(), *self._dynamic.items()]
         n = len(entries)
         ids = tuple(oid for oid, _ in entries)
-        c: FloatArray = np.array([e.center for _, e in entries], dtype=np.float64).reshape(n, 3)
-        v: FloatArray = np.array([e.velocity for _, e in entries], dtype=np.float64).reshape(n, 3)
-        r: FloatArray = np.array([e.radius for _, e in entries], dtype=np.float64).reshape(n)
-        h: FloatArray = np.array([e.half_height for _, e in entries], dtype=np.float64).reshape(n)
+        # one (n, 8) array from one flat list, then each column block copied out whole
+        # (contiguous): half the time of four arrays built from four lists
+        flat: list[float] = []
+        extend, append = flat.extend, flat.append
+        for _, e in entries:
+            extend(e.center)
+            extend(e.velocity)
+            append(e.radius)
+            append(e.half_height)
+        rows = np.array(flat, dtype=np.float64).reshape(n, 8)
+        c: FloatArray = rows[:, 0:3].copy()
+        v: FloatArray = rows[:, 3:6].copy()
+        r: FloatArray = rows[:, 6].copy()
+        h: FloatArray = rows[:, 7].copy()
         for a in (c, v, r, h):
             a.flags.writeable = False
         self._snapshot = ObstacleSet(ids, c, v, r, h)
