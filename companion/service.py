@@ -98,6 +98,12 @@ OBSTACLE_MESSAGES = frozenset({11037, 330, 246})  # OBSTACLE_DISTANCE_3D, _DISTA
 FEED_SOURCE_MQTT = "mqtt"
 FEED_SOURCE_MAVLINK = "mavlink"
 _BRAKE_REASONS = frozenset({Reason.STALE_POSITION, Reason.PLANNER_ERROR})
+
+
+def _is_position(msg: Any) -> bool:
+    return bool(msg.get_msgId() == MSG_LOCAL_POSITION_NED)
+
+
 #: reopening a link that closed by itself: first wait, longest wait (doubling), s
 REOPEN_BACKOFF_S = (0.5, 5.0)
 #: recorded MQTT payloads waiting for their data to be written: beyond this many (a starved
@@ -210,6 +216,10 @@ class CompanionService:
             cfg.link.parsed_endpoint(), self.codec, raw_hook=self._record, queue_size=2000
         )
         link.on_messages = self._on_messages
+        # a datagram's messages after its (last) position are taken in after the plan: the
+        # setpoint does not wait for the obstacle messages that follow the position (about a
+        # tenth of the datagrams; they are in the next plan, 20 ms later)
+        link.split_after = _is_position
         self._link, self._stop, self._fatal = link, stop, None
         try:
             async with link:
@@ -329,9 +339,10 @@ class CompanionService:
             self._on_messages(batch)
 
     def _on_messages(self, batch: list[Any]) -> None:
-        """One received batch (a datagram's messages), in the link's read callback: taken
-        in, then, if it brought a position, planned from at once (the setpoint goes out
-        before anything else is read). No exception escapes into the transport, where
+        """One received batch (a datagram's messages up to its last position, or the rest of
+        them: ``link.split_after``), in the link's read callback: taken in, then, if it
+        brought a position, planned from at once (the setpoint goes out before anything else
+        is read, the rest of the datagram included). No exception escapes into the transport, where
         asyncio would only log it: one stops the daemon and :meth:`run` raises it."""
         try:
             position = self._take(batch)
@@ -365,7 +376,7 @@ class CompanionService:
                 engage.handle(msg, vclock.now(now), step=False)
                 if mid in OBSTACLE_MESSAGES:
                     self._obstacle_message(msg, now)
-        if batch:  # the engagement's state logic once, on the whole datagram
+        if batch:  # the engagement's state logic once per batch (a datagram, or its part)
             engage.step(vclock.now(now))
         return position
 

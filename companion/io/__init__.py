@@ -25,7 +25,11 @@ the codec. Every transport is a :class:`MessageLink`:
   instead of the inbox: a consumer that must act on a message before anything else is
   read (the daemon plans as soon as a position arrives) does not wait for a task switch,
   and what it records as received is exactly what it has taken in. The inbox stays empty;
-  ``receive`` still raises :class:`LinkClosedError` when the link closes.
+  ``receive`` still raises :class:`LinkClosedError` when the link closes. With
+  ``link.split_after = predicate`` a batch goes over in two parts: up to and including the
+  last message the predicate holds for, then the rest, each recorded just before it is
+  handed over (the daemon plans on the datagram's position before it parses the obstacle
+  messages that follow it, and its tlog shows them after its answer).
 * ``raw_hook(direction, frame)`` is called with the bytes of every valid frame received and
   every frame sent, exactly as on the wire, so a tlog recorder needs no re-encoding. Frames
   the codec dropped are not passed on; they are counted in ``link.codec.stats``.
@@ -149,6 +153,10 @@ class MessageLink:
         #: when set, called with each received batch (one datagram's or read's messages)
         #: as it arrives, after the raw hook, instead of queueing them (see the notes)
         self.on_messages: Callable[[list[MavMessage]], None] | None = None
+        #: with :attr:`on_messages`: a batch is handed over in two parts, up to and including
+        #: the last message this is true of, then the rest (each recorded by the raw hook just
+        #: before it is handed over; see the notes)
+        self.split_after: Callable[[MavMessage], bool] | None = None
         self.stats = LinkStats()
         self._inbox: deque[MavMessage] = deque(maxlen=queue_size)
         self._ready = asyncio.Event()
@@ -237,11 +245,19 @@ class MessageLink:
         hook = self.raw_hook
         take = self.on_messages
         if take is not None:  # the consumer takes them as they come, nothing is queued
-            if hook is not None:
-                for msg in msgs:
-                    hook(Direction.IN, bytes(msg.get_msgbuf()))
-            if msgs:
-                take(msgs)
+            split = self.split_after
+            cut = len(msgs)
+            if split is not None:
+                for i in range(len(msgs) - 1, -1, -1):
+                    if split(msgs[i]):
+                        cut = i + 1
+                        break
+            for part in (msgs[:cut], msgs[cut:]) if cut < len(msgs) else (msgs,):
+                if hook is not None:
+                    for msg in part:
+                        hook(Direction.IN, bytes(msg.get_msgbuf()))
+                if part:
+                    take(part)
             self._maybe_log()
             return
         for msg in msgs:

@@ -41,10 +41,12 @@ what was received before it but taken in after it comes after, at no earlier tim
 come from the payload (``ttl_s``) or the configured default, as in the daemon. A feed whose
 record is damaged or missing is counted (``feed_problems``) and skipped.
 
-Datagrams: the daemon takes in one datagram's messages at once, so the replay rebuilds
-them from the log: a new one after each of our answers, after a record-only frame of the
-recorder (component 155: written between datagrams), when :data:`DATAGRAM_BYTES` would be
-exceeded, or after a gap of more than :data:`DATAGRAM_GAP_US` between received records.
+Datagrams: the daemon takes in a datagram's messages in at most two batches (those up to
+its last position; after its answer, the rest: the tlog records them in that order), so the
+replay rebuilds the batches from the log: a new one after each of our answers, after a
+record-only frame of the recorder (component 155: written between batches), when
+:data:`DATAGRAM_BYTES` would be exceeded, or after a gap of more than
+:data:`DATAGRAM_GAP_US` between received records.
 
 Time: the replay's clock is the record timestamps; the daemon's was its monotonic clock.
 Both count the same intervals, but a decision is stamped when its setpoint is written

@@ -155,6 +155,43 @@ async def test_raw_hook_sees_every_frame_both_ways():
     assert seen[2][1] == bytes(reply.get_msgbuf())
 
 
+async def test_on_messages_splits_a_datagram_after_its_last_marked_message():
+    """With ``split_after``, one datagram's messages go over in two parts: up to and
+    including the last message the predicate holds for, then the rest; the raw hook records
+    each part just before it is handed over (so a recorder sees the consumer's order)."""
+    events: list[tuple[str, object]] = []
+    vehicle = UdpLink(
+        endpoint="udpin:127.0.0.1:0",
+        codec=codec(1),
+        raw_hook=lambda d, f: events.append(("hook", f)) if d is Direction.IN else None,
+    )
+    vehicle.on_messages = lambda part: events.append(("take", [m.custom_mode for m in part]))
+    vehicle.split_after = lambda m: m.custom_mode >= 100  # the "positions" of this test
+    async with vehicle, client(vehicle.local_address[1]) as gcs:
+        sock = raw_socket()
+        enc = codec(255)
+        cases = ([1, 100, 2, 3], [1, 2], [1, 100], [100, 1, 101, 2], [5])
+        for modes in cases:
+            events.clear()
+            sock.sendto(b"".join(enc.send(heartbeat(m)) for m in modes), vehicle.local_address)
+            deadline = asyncio.get_running_loop().time() + TIMEOUT_S
+            while sum(len(p) for k, p in events if k == "take") < len(modes):
+                assert asyncio.get_running_loop().time() < deadline
+                await asyncio.sleep(0.005)
+            takes = [p for k, p in events if k == "take"]
+            kinds = [k for k, _ in events]
+            if modes == [1, 100, 2, 3]:
+                assert takes == [[1, 100], [2, 3]]
+                assert kinds == ["hook", "hook", "take", "hook", "hook", "take"]
+            elif modes == [100, 1, 101, 2]:
+                assert takes == [[100, 1, 101], [2]]  # after the last one
+            else:
+                assert takes == [modes]  # nothing after a marked message: one part
+        sock.close()
+        assert gcs.stats.tx_frames == 0
+    assert vehicle.stats.queue_dropped == 0
+
+
 async def test_full_inbox_drops_the_oldest_and_counts():
     arrived = asyncio.Event()
     count = {"n": 0}
