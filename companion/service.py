@@ -573,12 +573,17 @@ class CompanionService:
 
     def _record_obstacles(self, obstacles: ObstacleSet, time_boot_ms: int) -> None:
         """The obstacle set this plan used, into the tlog only (companion.obstacles.record)."""
-        msgs = self.obstacle_recorder.maybe_record(obstacles, time_boot_ms)
-        if not msgs or self.tlog is None:
+        if self.tlog is None:
+            return
+        frames = self.obstacle_recorder.maybe_record_frames(
+            obstacles, time_boot_ms, self._record_enc
+        )
+        if not frames:
             return
         stamp = int(self._wall() * 1e6)
-        for m in msgs:
-            self.tlog.write_valid(stamp, self._record_enc.encode(m), link=LINK_SENT)
+        write = self.tlog.write_valid
+        for f in frames:
+            write(stamp, f, link=LINK_SENT)
 
     def _record_feed_mark(self, raw: bytes, now_s: float) -> None:
         """The MQTT subscriber is applying ``raw`` at ``now_s``: its marker, into the tlog

@@ -23,16 +23,21 @@ back into snapshots.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import struct
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Final
 
 import numpy as np
 
 from companion.link.codec import MavMessage, build_message, dialect
+from companion.link.framing import FrameEncoder
 from companion.planner.types import ObstacleSet
 
 _DEBUG_VECT: Final[Any] = dialect.MAVLink_debug_vect_message
+#: its payload, packed directly (time_usec, x, y, z, name: MAVLink's wire order)
+_DEBUG_VECT_PACK: Final = struct.Struct("<Qfff10s").pack
+_DEBUG_VECT_PROTOTYPE: Final[Any] = _DEBUG_VECT(b"", 0, 0.0, 0.0, 0.0)
 
 __all__ = [
     "COUNT_NAME",
@@ -79,50 +84,91 @@ class ObstacleRecorder:
         self.snapshots = 0
 
     def maybe_record(self, obstacles: ObstacleSet, time_boot_ms: int) -> list[MavMessage]:
-        if self.period_s == float("inf") or obstacles is self._last:
+        """The messages recording ``obstacles`` now, or none (see the class notes)."""
+        return self.encode(obstacles, time_boot_ms) if self._due(obstacles, time_boot_ms) else []
+
+    def maybe_record_frames(
+        self, obstacles: ObstacleSet, time_boot_ms: int, encoder: FrameEncoder
+    ) -> list[bytes]:
+        """:meth:`maybe_record`, as the frames ``encoder`` makes of those messages (the
+        daemon's path: the DEBUG_VECT payloads are packed directly, no message objects)."""
+        if not self._due(obstacles, time_boot_ms):
             return []
+        return self.frames(obstacles, time_boot_ms, encoder)
+
+    def _due(self, obstacles: ObstacleSet, time_boot_ms: int) -> bool:
+        if self.period_s == float("inf") or obstacles is self._last:
+            return False
         now_s = time_boot_ms / 1000.0
         if 0.0 <= now_s - self._last_t < self.period_s and (
             obstacles.ids == self._last_ids or all(i in self._index for i in obstacles.ids)
         ):
-            return []
+            return False
         self._last = obstacles
         self._last_ids = obstacles.ids
         self._last_t = now_s
         self.snapshots += 1
-        return self.encode(obstacles, time_boot_ms)
+        return True
 
     def encode(self, obstacles: ObstacleSet, time_boot_ms: int) -> list[MavMessage]:
-        out: list[MavMessage] = []
         usec = int(time_boot_ms) * 1000
-        out.append(
-            build_message(
-                "NAMED_VALUE_INT",
-                time_boot_ms=int(time_boot_ms),
-                name=COUNT_NAME,
-                value=obstacles.count,
-            )
-        )
+        out: list[MavMessage] = [_count(obstacles, time_boot_ms)]
+        for part in self._parts(obstacles):
+            if isinstance(part, str):
+                out.append(_status(part))
+            else:
+                name, x, y, z = part
+                # the class itself (what build_message makes, without its checks: these
+                # values are the store's, finite by construction)
+                out.append(_DEBUG_VECT(name, usec, x, y, z))
+        return out
+
+    def frames(
+        self, obstacles: ObstacleSet, time_boot_ms: int, encoder: FrameEncoder
+    ) -> list[bytes]:
+        """``[encoder.encode(m) for m in self.encode(...)]``, byte for byte, in about half
+        the time: a snapshot of 115 obstacles is 346 DEBUG_VECT."""
+        usec = int(time_boot_ms) * 1000
+        enc, frame, pack = encoder.encode, encoder.frame, _DEBUG_VECT_PACK
+        out = [enc(_count(obstacles, time_boot_ms))]
+        for part in self._parts(obstacles):
+            if isinstance(part, str):
+                out.append(enc(_status(part)))
+            else:
+                name, x, y, z = part
+                raw = pack(usec, x, y, z, name)  # MAVLink 2 drops the trailing zeros
+                out.append(frame(_DEBUG_VECT_PROTOTYPE, raw.rstrip(b"\x00") or raw[:1]))
+        return out
+
+    def _parts(self, obstacles: ObstacleSet) -> Iterator[str | tuple[bytes, float, float, float]]:
+        """In order, per obstacle: the STATUSTEXT text announcing its index when it is new,
+        then its three vectors (name, x, y, z): centre, velocity, (radius, half height, 0)."""
         c = obstacles.center_ned_m.tolist()
         v = obstacles.velocity_ned_mps.tolist()
         r = obstacles.radius_m.tolist()
         h = obstacles.half_height_m.tolist()
+        index = self._index
         for i, oid in enumerate(obstacles.ids):
-            k = self._index.get(oid)
+            k = index.get(oid)
             if k is None:
-                k = min(len(self._index), _MAX_INDEX)
-                self._index[oid] = k
-                text = f"{STATUS_PREFIX}{k}: {oid}"[:_STATUS_MAX]
-                out.append(build_message("STATUSTEXT", severity=_MAV_SEVERITY_DEBUG, text=text))
-            for prefix, (x, y, z) in (
-                (b"OBP", c[i]),
-                (b"OBV", v[i]),
-                (b"OBS", (r[i], h[i], 0.0)),
-            ):
-                # the class itself (what build_message makes, without its checks: these
-                # values are the store's, finite by construction; ~50 per snapshot)
-                out.append(_DEBUG_VECT(b"%s%d" % (prefix, k), usec, x, y, z))
-        return out
+                k = min(len(index), _MAX_INDEX)
+                index[oid] = k
+                yield f"{STATUS_PREFIX}{k}: {oid}"[:_STATUS_MAX]
+            x, y, z = c[i]
+            yield b"OBP%d" % k, x, y, z
+            x, y, z = v[i]
+            yield b"OBV%d" % k, x, y, z
+            yield b"OBS%d" % k, r[i], h[i], 0.0
+
+
+def _count(obstacles: ObstacleSet, time_boot_ms: int) -> MavMessage:
+    return build_message(
+        "NAMED_VALUE_INT", time_boot_ms=int(time_boot_ms), name=COUNT_NAME, value=obstacles.count
+    )
+
+
+def _status(text: str) -> MavMessage:
+    return build_message("STATUSTEXT", severity=_MAV_SEVERITY_DEBUG, text=text)
 
 
 @dataclass(slots=True)

@@ -75,6 +75,34 @@ def test_snapshot_round_trips_through_the_wire() -> None:
     assert reader.incomplete == 0
 
 
+@given(
+    st.lists(
+        st.tuples(
+            st.lists(st.sampled_from([f"o{i}" for i in range(12)]), unique=True, max_size=12),
+            st.floats(-1e6, 1e6, allow_nan=False),
+            st.integers(0, 2**32 - 1),
+        ),
+        min_size=1,
+        max_size=5,
+    )
+)
+def test_frames_are_the_messages_encoded_byte_for_byte(snapshots) -> None:
+    """The daemon's path (frames packed directly) writes exactly what encoding the
+    recorder's messages writes: same bytes, same sequence numbers, same indices."""
+    by_msgs, by_frames = ObstacleRecorder(5.0), ObstacleRecorder(5.0)
+    enc_a = FrameEncoder(system_id=1, component_id=155)
+    enc_b = FrameEncoder(system_id=1, component_id=155)
+    for ids, x, t_ms in snapshots:
+        s = oset(ids, [x + i for i in range(len(ids))])
+        expected = [enc_a.encode(m) for m in by_msgs.encode(s, t_ms)]
+        assert by_frames.frames(s, t_ms, enc_b) == expected
+    # and the decision is the same as maybe_record's
+    a, b = ObstacleRecorder(2.0), ObstacleRecorder(2.0)
+    for ids, x, t_ms in snapshots:
+        s = oset(ids, [x] * len(ids))
+        assert bool(a.maybe_record(s, t_ms)) == bool(b.maybe_record_frames(s, t_ms, enc_b))
+
+
 def test_rate_limit_and_id_changes() -> None:
     rec = ObstacleRecorder(2.0)  # at most every 0.5 s while the ids stay the same
     a = oset(["a", "b"])
