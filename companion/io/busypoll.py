@@ -26,6 +26,7 @@ import asyncio
 import selectors
 import socket
 import time
+from collections.abc import Callable
 from typing import Any
 
 __all__ = ["BusyPollSelector", "new_event_loop", "recv_polling"]
@@ -52,7 +53,7 @@ class BusyPollSelector(_Base):  # type: ignore[misc]  # DefaultSelector is an al
         start = clock()
         spin = self.spin_s if timeout is None else min(self.spin_s, timeout)
         end = start + spin
-        poll = super().select
+        poll: Callable[[float | None], list[tuple[selectors.SelectorKey, int]]] = super().select
         while True:
             ready = poll(0)
             if ready:
@@ -62,8 +63,8 @@ class BusyPollSelector(_Base):  # type: ignore[misc]  # DefaultSelector is an al
                 break
         self.sleeps += 1
         if timeout is None:
-            return poll(None)  # type: ignore[no-any-return]
-        return poll(max(0.0, timeout - (clock() - start)))  # type: ignore[no-any-return]
+            return poll(None)
+        return poll(max(0.0, timeout - (clock() - start)))
 
 
 def new_event_loop(busy_poll_us: float = 0.0) -> asyncio.AbstractEventLoop:
