@@ -5,7 +5,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$root"
-tools/bootstrap.sh >&2
+tools/bootstrap.sh dev >&2
 if [ "$#" -eq 0 ]; then
     set -- demo --scenario paper --out out/demo
 fi
