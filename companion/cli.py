@@ -10,7 +10,7 @@ import argparse
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 from companion import __version__
@@ -21,6 +21,29 @@ __all__ = ["main"]
 EXIT_OK = 0
 EXIT_FAILED = 1
 EXIT_BAD_INPUT = 2
+
+#: the subcommands that need an extra beyond what `companion run` imports: the extra and the
+#: third-party modules it brings (checked before the subcommand imports anything heavy)
+EXTRAS_NEEDED: dict[str, tuple[str, tuple[str, ...]]] = {
+    # scikit-fuzzy imports scipy, networkx and packaging without declaring them
+    "bench": ("bench", ("skfuzzy", "scipy", "networkx", "packaging")),
+}
+
+
+def missing_extra(command: str) -> str | None:
+    """None when ``command`` has what it imports, else the message naming the install."""
+    import importlib.util  # noqa: PLC0415
+
+    if command not in EXTRAS_NEEDED:
+        return None
+    extra, modules = EXTRAS_NEEDED[command]
+    absent = [m for m in modules if importlib.util.find_spec(m) is None]
+    if not absent:
+        return None
+    return (
+        f"companion {command} needs the {extra!r} extra, which is not installed "
+        f"(no module {', '.join(absent)}): pip install 'fpid-apfm-companion[{extra}]'"
+    )
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -71,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     replay.add_argument("file", help="the .tlog to replay")
     replay.add_argument(
         "--config",
-        help="companion TOML whose planner is replayed (default: configs/companion.toml)",
+        help="companion TOML replayed (default: configs/companion.toml, the log's mission)",
     )
     replay.add_argument("--out", default="out/replay", help="output folder (default: out/replay)")
     replay.add_argument("--json", action="store_true", help="one JSON summary object on stdout")
@@ -144,8 +167,8 @@ def _print_sim(m: dict[str, Any]) -> None:
 
 
 def _cmd_sim(args: argparse.Namespace) -> int:
-    from companion.scenario.models import load_scenario  # noqa: PLC0415
-    from companion.sim.runner import run_scenario  # noqa: PLC0415
+    from sim_bridge.runner import run_scenario  # noqa: PLC0415
+    from sim_bridge.scenario import load_scenario  # noqa: PLC0415
 
     scenario = load_scenario(args.scenario)
     result = run_scenario(scenario, planner=args.planner, plant=args.plant)
@@ -158,7 +181,7 @@ def _cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    from companion.bench import format_bench, run_bench  # noqa: PLC0415
+    from fpid_harness.bench import format_bench, run_bench  # noqa: PLC0415
 
     results = run_bench(quick=args.quick)
     if args.json:
@@ -212,7 +235,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from pathlib import Path  # noqa: PLC0415
 
-    from companion.demo import run_demo  # noqa: PLC0415
+    from fpid_harness.demo import run_demo  # noqa: PLC0415
 
     m = run_demo(
         scenario=args.scenario,
@@ -245,12 +268,12 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
-    from companion.planner.fuzzy import load_fuzzy_config  # noqa: PLC0415
-    from companion.scenario.models import load_scenario  # noqa: PLC0415
+    from companion.fuzzy import load_fuzzy_config  # noqa: PLC0415
+    from companion.mission.models import load_mission  # noqa: PLC0415
     from companion.settings import load_companion_config  # noqa: PLC0415
 
     cfg = load_companion_config(args.file)
-    scenario = load_scenario(cfg.mission.scenario)
+    scenario = load_mission(cfg.mission.scenario)
     load_fuzzy_config(scenario.planner.fuzzy_path())
     ep = cfg.link.parsed_endpoint()
     print(f"configuration OK: {args.file or 'configs/companion.toml'}")
@@ -266,31 +289,41 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from companion.replay.cli import run_replay_command  # noqa: PLC0415
+
+    return run_replay_command(args)
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from companion.report.cli import run_report_command  # noqa: PLC0415
+
+    return run_report_command(args)
+
+
+#: each subcommand's function (its heavy imports are inside it)
+_COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "sim": _cmd_sim,
+    "bench": _cmd_bench,
+    "check-config": _cmd_check_config,
+    "run": _cmd_run,
+    "demo": _cmd_demo,
+    "replay": _cmd_replay,
+    "report": _cmd_report,
+}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    problem = missing_extra(args.command)
+    if problem is not None:
+        print(f"companion: {problem}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     try:
-        if args.command == "sim":
-            return _cmd_sim(args)
-        if args.command == "bench":
-            return _cmd_bench(args)
-        if args.command == "check-config":
-            return _cmd_check_config(args)
-        if args.command == "run":
-            return _cmd_run(args)
-        if args.command == "demo":
-            return _cmd_demo(args)
-        if args.command == "replay":
-            from companion.replay.cli import run_replay_command  # noqa: PLC0415
-
-            return run_replay_command(args)
-        if args.command == "report":
-            from companion.report.cli import run_report_command  # noqa: PLC0415
-
-            return run_report_command(args)
+        return _COMMANDS[args.command](args)  # argparse rejects unknown commands
     except ConfigError as exc:
         print(f"companion: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    raise AssertionError(args.command)  # argparse rejects unknown commands
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pytest
 
-from companion.demo import run_demo
-from companion.io.mosquitto import free_port
+from fpid_harness.demo import run_demo
+from fpid_harness.mosquitto import free_port
 from tests.mqtt_broker import running_broker
 
 

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import pytest
 
-from companion.io.mosquitto import MosquittoBroker, TlsFiles, find_mosquitto, free_port
+from fpid_harness.mosquitto import MosquittoBroker, TlsFiles, find_mosquitto, free_port
 
 __all__ = [
     "MosquittoBroker",

@@ -47,7 +47,7 @@ def test_bench_quick_json_has_every_key(capsys):
 
 
 def test_bench_human_table(capsys):
-    from companion.bench import format_bench
+    from fpid_harness.bench import format_bench
 
     text = format_bench(
         {

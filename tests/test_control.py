@@ -9,11 +9,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from companion.control import ControlLoop, Reason
+from companion.planner.build import build_planner
 from companion.planner.limits import Limits, setpoint_violations
 from companion.planner.types import ObstacleSet, SetpointMode, VehicleState
-from companion.scenario.models import load_scenario
 from companion.settings import FailsafeConfig
-from companion.sim.runner import build_planner
+from sim_bridge.scenario import load_scenario
 
 SC = load_scenario("paper")
 FS = FailsafeConfig(position_stale_s=0.5, feed_lost_speed_cap_mps=1.0)

@@ -62,7 +62,7 @@ def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys, personal
 def test_demo_flies_the_paper_scenario_with_movers_over_mqtt(tmp_path, mqtt_broker, personality):
     """The README's main command, end to end: the paper scenario, lockstep, both
     personalities, the movers on a real Mosquitto: completed without a collision."""
-    from companion.demo import run_demo
+    from fpid_harness.demo import run_demo
 
     m = run_demo(
         scenario="paper",

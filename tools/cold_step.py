@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-from companion.bench import _obstacle_field
+from companion.planner.build import build_planner
 from companion.planner.types import VehicleState
-from companion.scenario.models import load_scenario
-from companion.sim.runner import build_planner
+from fpid_harness.bench import _obstacle_field
+from sim_bridge.scenario import load_scenario
 
 GAPS_S = (0.0, 0.002, 0.02)
 

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import argparse
 
-from companion.scenario.models import load_scenario
-from companion.sim.runner import run_scenario
+from sim_bridge.runner import run_scenario
+from sim_bridge.scenario import load_scenario
 
 SCENARIOS = ("paper", "trap", "crossing", "forest")
 

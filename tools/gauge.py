@@ -15,8 +15,8 @@ import sys
 import time
 
 from companion.link.codec import MavlinkCodec, build_message
-from companion.scenario.models import load_scenario
 from sim_bridge.lockstep_client import position_interval_command
+from sim_bridge.scenario import load_scenario
 from sim_bridge.session import SessionConfig, SitlSession
 
 

@@ -77,9 +77,9 @@ from typing import Final
 
 import numpy as np
 
+from companion.mission.models import ObstacleConfig
 from companion.obstacles.schema import ObstacleFeedError
 from companion.planner.types import FloatArray, ObstacleSet
-from companion.scenario.models import ObstacleConfig
 
 __all__ = [
     "MAX_ABS_COORD_M",
@@ -229,6 +229,20 @@ def _as_obstacles(obstacles: ObstacleSet | Iterable[Obstacle]) -> list[Obstacle]
     return out
 
 
+def _static_obstacle(o: object) -> Obstacle | None:
+    """One of :meth:`ObstacleStore.set_static`'s inputs as an :class:`Obstacle`; None for a
+    configured obstacle with a ``motion`` (not stored)."""
+    if isinstance(o, ObstacleConfig):
+        if o.moving:
+            return None
+        return Obstacle(o.id, o.center_ned_m, o.radius_m, (0.0, 0.0, 0.0), o.half_height_m)
+    if isinstance(o, Obstacle):
+        return o
+    raise ObstacleStoreError(
+        f"static obstacles: ObstacleConfig or Obstacle, got {type(o).__name__}"
+    )
+
+
 class ObstacleStore:
     """Obstacles from every source, merged by id, with TTL (see the module notes)."""
 
@@ -265,17 +279,10 @@ class ObstacleStore:
         entries: dict[str, _Entry] = {}
         movers = False
         for o in obstacles:
-            if isinstance(o, ObstacleConfig):
-                if o.moving:
-                    movers = True
-                    continue
-                ob = Obstacle(o.id, o.center_ned_m, o.radius_m, (0.0, 0.0, 0.0), o.half_height_m)
-            elif isinstance(o, Obstacle):
-                ob = o
-            else:
-                raise ObstacleStoreError(
-                    f"static obstacles: ObstacleConfig or Obstacle, got {type(o).__name__}"
-                )
+            ob = _static_obstacle(o)
+            if ob is None:  # a configured mover: its position comes from a feed
+                movers = True
+                continue
             entry = self._entry("config", None, ob, 0.0, math.inf)
             if entry is None:
                 raise ObstacleStoreError(f"static obstacle {ob!r}: a value breaks a rule")
@@ -318,59 +325,14 @@ class ObstacleStore:
         if not isinstance(source, str) or not source:
             raise ObstacleStoreError(f"source = {source!r}: must be a non-empty string")
         now = _check_time("now_s", now_s)
-        if isinstance(obstacles, ObstacleSet) and obstacles.count >= _ARRAY_CHECKS_FROM:
-            ids: Sequence[object] = obstacles.ids  # a feed's snapshot: checked as arrays
-            ttls = self._ttls(ttl_s, len(ids))
-            entries = _entries_of_set(source, scan, obstacles, now, ttls)
-        else:
-            obs = _as_obstacles(obstacles)
-            ids = [ob.id for ob in obs]
-            ttls = self._ttls(ttl_s, len(obs))
-            entries = [
-                self._entry(source, scan, ob, now, now + ttl)
-                for ob, ttl in zip(obs, ttls, strict=True)
-            ]
+        ids, entries = self._entries(source, scan, obstacles, now, ttl_s)
         st = self._source(source)
         st.updates += 1
         st.last_update_s = now
         seen: set[str] = set()
-        taken = 0
-        for oid, entry in zip(ids, entries, strict=True):
-            if oid in self._static:
-                st.static_shadowed += 1
-                continue
-            if not isinstance(oid, str) or oid in seen:
-                st.rejected += 1
-                continue
-            old = self._dynamic.get(oid)
-            if entry is None or (old is not None and now < old.updated_s):
-                st.rejected += 1
-                continue
-            seen.add(oid)
-            if old is not None:
-                del self._dynamic[oid]  # re-inserted at the end: most recently updated
-            elif len(self._static) + len(self._dynamic) >= self.max_obstacles:
-                if not self._dynamic:
-                    st.rejected += 1
-                    continue
-                self._evict_oldest()
-            self._dynamic[oid] = entry
-            if entry.expires_s < self._next_expiry_s:
-                self._next_expiry_s = entry.expires_s
-            if entry.velocity != (0.0, 0.0, 0.0):
-                self._moving_expected = True
-            taken += 1
+        taken = self._merge(st, ids, entries, now, seen)
         st.obstacles += taken
-        gone: list[str] = []
-        if scan is not None:
-            gone = [
-                oid
-                for oid, e in self._dynamic.items()
-                if e.source == source and e.scan == scan and oid not in seen
-            ]
-            for oid in gone:
-                del self._dynamic[oid]
-            st.removed += len(gone)
+        gone = 0 if scan is None else self._drop_unseen(source, scan, seen, st)
         if taken or gone:
             self._changed()
         return taken
@@ -471,6 +433,83 @@ class ObstacleStore:
         if len(ttls) != n:
             raise ObstacleStoreError(f"ttl_s: {len(ttls)} values for {n} obstacles")
         return [d if t is None else _check_ttl("ttl_s", t) for t in ttls]
+
+    def _entries(
+        self,
+        source: str,
+        scan: str | None,
+        obstacles: ObstacleSet | Iterable[Obstacle],
+        now: float,
+        ttl_s: float | Sequence[float | None] | None,
+    ) -> tuple[Sequence[object], list[_Entry | None]]:
+        """:meth:`upsert`'s ids and their checked entries (None: refused), in input order."""
+        if isinstance(obstacles, ObstacleSet):
+            ids: Sequence[object] = obstacles.ids
+            if len(ids) >= _ARRAY_CHECKS_FROM:  # a feed's snapshot: checked as arrays
+                return ids, _entries_of_set(
+                    source, scan, obstacles, now, self._ttls(ttl_s, len(ids))
+                )
+            obs = _as_obstacles(obstacles)  # the same ids, in the same order
+        else:
+            obs = _as_obstacles(obstacles)
+            ids = [ob.id for ob in obs]
+        ttls = self._ttls(ttl_s, len(obs))
+        entries = [
+            self._entry(source, scan, ob, now, now + ttl) for ob, ttl in zip(obs, ttls, strict=True)
+        ]
+        return ids, entries
+
+    def _merge(
+        self,
+        st: SourceStats,
+        ids: Sequence[object],
+        entries: list[_Entry | None],
+        now: float,
+        seen: set[str],
+    ) -> int:
+        """Apply :meth:`upsert`'s entries by the merging rules; how many were taken. Counts
+        the refused ones on ``st`` and adds the ids written (or left for a full store) to
+        ``seen``."""
+        static, dynamic = self._static, self._dynamic
+        taken = 0
+        for oid, entry in zip(ids, entries, strict=True):
+            if oid in static:
+                st.static_shadowed += 1
+                continue
+            if not isinstance(oid, str) or oid in seen:
+                st.rejected += 1
+                continue
+            old = dynamic.get(oid)
+            if entry is None or (old is not None and now < old.updated_s):
+                st.rejected += 1
+                continue
+            seen.add(oid)
+            if old is not None:
+                del dynamic[oid]  # re-inserted at the end: most recently updated
+            elif len(static) + len(dynamic) >= self.max_obstacles:
+                if not dynamic:
+                    st.rejected += 1
+                    continue
+                self._evict_oldest()
+            dynamic[oid] = entry
+            if entry.expires_s < self._next_expiry_s:
+                self._next_expiry_s = entry.expires_s
+            if entry.velocity != (0.0, 0.0, 0.0):
+                self._moving_expected = True
+            taken += 1
+        return taken
+
+    def _drop_unseen(self, source: str, scan: str, seen: set[str], st: SourceStats) -> int:
+        """Remove ``source``'s entries of ``scan`` that this scan no longer has; how many."""
+        gone = [
+            oid
+            for oid, e in self._dynamic.items()
+            if e.source == source and e.scan == scan and oid not in seen
+        ]
+        for oid in gone:
+            del self._dynamic[oid]
+        st.removed += len(gone)
+        return len(gone)
 
     @staticmethod
     def _entry(

@@ -5,6 +5,15 @@ planner of ``--config`` open loop over it, write ``OUT/replay.tlog`` and
 ``OUT/replay.json``, print the summary (``--json``: one JSON object). With them: send the
 vehicle's recorded telemetry to ``--to`` at the recorded pace, FACTOR times faster.
 
+The mission (:func:`choose_mission`), as ``companion report`` takes it: without
+``--config``, the one the log names (the daemon's ``FPID mission: <name>`` record, found
+by name only with :func:`companion.tlogread.resolve_mission`), with the default
+configuration's other settings; a note on stderr says so. A log that names none is
+replayed with the default configuration's mission; one whose mission does not resolve
+too, with a warning. With ``--config``, its mission, and a warning when the log names
+another. Warnings go to stderr and into ``replay.json``'s ``warnings``; notes and
+warnings alike never touch stdout, so ``--json`` stays one object.
+
 Exit codes: 0 done; 2 bad input (no such file, not a tlog, a bad configuration, a bad
 ``--to`` or ``--speed``).
 """
@@ -17,11 +26,13 @@ import json
 import math
 import sys
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Final
 
 from companion.io.tlog import iter_tlog
 from companion.link.endpoints import Endpoint, EndpointError, EndpointKind
+from companion.mission.models import Mission, load_mission
 from companion.replay.files import (
     NotATlogError,
     read_timeline,
@@ -31,8 +42,10 @@ from companion.replay.files import (
 from companion.replay.openloop import ReplaySetup, run_open_loop
 from companion.replay.player import play_udp, playback_frames
 from companion.replay.summary import format_summary, summarize
+from companion.settings import CompanionConfig
+from companion.tlogread import resolve_mission
 
-__all__ = ["Progress", "run_replay_command"]
+__all__ = ["MissionChoice", "Progress", "choose_mission", "run_replay_command"]
 
 EXIT_OK: Final = 0
 EXIT_BAD_INPUT: Final = 2
@@ -84,6 +97,63 @@ def _fail(text: str) -> int:
     return EXIT_BAD_INPUT
 
 
+@dataclass(slots=True)
+class MissionChoice:
+    """The mission replayed, where it came from, and what to tell the user about it."""
+
+    config: CompanionConfig  # its ``mission.scenario`` names the mission replayed
+    mission: Mission
+    source: str  # where the mission came from, for the summary
+    notes: list[str] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
+
+
+def choose_mission(
+    cfg: CompanionConfig, *, explicit: bool, log_missions: list[str]
+) -> MissionChoice:
+    """The mission to replay (module notes): ``cfg`` is ``--config``'s when ``explicit``,
+    else the default configuration; ``log_missions`` the names the log's mission records
+    give, in file order. Raises ConfigError when the configuration's mission is the one
+    replayed and does not load."""
+    named = list(dict.fromkeys(log_missions))
+    if explicit:
+        sc = load_mission(cfg.mission.scenario)
+        choice = MissionChoice(cfg, sc, "--config")
+        other = [m for m in named if m != sc.name]
+        if other:
+            choice.warnings.append(
+                f"the log says mission {', '.join(map(repr, other))} was flown, but "
+                f"--config's mission is {sc.name!r}: the replay plans {sc.name!r}, so its "
+                "setpoints need not match the recorded ones"
+            )
+        return choice
+    if not named:
+        return MissionChoice(cfg, load_mission(cfg.mission.scenario), "the default configuration")
+    msc, where = resolve_mission(named[0])
+    if msc is not None:
+        mission_cfg = cfg.mission.model_copy(update={"scenario": where})
+        choice = MissionChoice(
+            cfg.model_copy(update={"mission": mission_cfg}), msc, "the log's mission record"
+        )
+        choice.notes.append(
+            f"the log names mission {msc.name!r}: replaying it ({where}) with the default "
+            "configuration's other settings (give --config for others)"
+        )
+    else:
+        choice = MissionChoice(cfg, load_mission(cfg.mission.scenario), "the default configuration")
+        choice.warnings.append(
+            f"the log names mission {named[0]!r}, which does not resolve to a scenario "
+            f"({where}): the default configuration's mission {choice.mission.name!r} is "
+            "replayed instead (give --config for the right one)"
+        )
+    if len(named) > 1:
+        choice.warnings.append(
+            f"the log holds daemon runs of several missions ({', '.join(map(repr, named))}): "
+            f"every session is replayed with {choice.mission.name!r}"
+        )
+    return choice
+
+
 def run_replay_command(args: argparse.Namespace) -> int:
     path = Path(args.file)
     if not path.exists():
@@ -93,13 +163,10 @@ def run_replay_command(args: argparse.Namespace) -> int:
     if args.realtime or args.speed is not None:
         return _play(args, path)
 
-    from companion.scenario.models import load_scenario  # noqa: PLC0415 - heavy imports
+    from companion.planner.build import build_planner  # noqa: PLC0415 - heavy imports
     from companion.settings import load_companion_config  # noqa: PLC0415
-    from companion.sim.runner import build_planner  # noqa: PLC0415
 
     cfg = load_companion_config(args.config)  # ConfigError: cli.main reports it, exit 2
-    scenario = load_scenario(cfg.mission.scenario)
-    planner = build_planner(scenario)
     ids = (cfg.link.system_id, cfg.link.component_id)
     size = path.stat().st_size
     progress = Progress(size, stream=sys.stderr) if size >= PROGRESS_MIN_BYTES else None
@@ -110,7 +177,15 @@ def run_replay_command(args: argparse.Namespace) -> int:
     finally:
         if progress is not None:
             progress.close()
-    result = run_open_loop(timeline, ReplaySetup.from_config(cfg, scenario, planner))
+    choice = choose_mission(cfg, explicit=args.config is not None, log_missions=timeline.missions)
+    for note in choice.notes:
+        print(f"companion replay: note: {note}", file=sys.stderr)
+    for warning in choice.warnings:
+        print(f"companion replay: warning: {warning}", file=sys.stderr)
+    planner = build_planner(choice.mission)
+    result = run_open_loop(
+        timeline, ReplaySetup.from_config(choice.config, choice.mission, planner)
+    )
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tlog_out, json_out = out / "replay.tlog", out / "replay.json"
@@ -120,6 +195,9 @@ def run_replay_command(args: argparse.Namespace) -> int:
         result,
         file=str(path),
         config=args.config or "configs/companion.toml",
+        mission=choice.mission.name,
+        mission_source=choice.source,
+        warnings=choice.warnings,
         outputs={"tlog": str(tlog_out), "json": str(json_out)},
     )
     write_replay_json(json_out, summary)

@@ -15,7 +15,7 @@ omitted.
 Obstacles (:func:`obstacle_tracks`), the first that applies:
 
 1. ``--config`` names a scenario with obstacles: the scenario's, moved to each position's
-   time with :class:`companion.scenario.world.World` (as ``companion demo``'s metrics do:
+   time with :class:`companion.mission.world.World` (as ``companion demo``'s metrics do:
    the simulated truth);
 2. the log holds the daemon's obstacle record: the obstacle set its planner used, with
    the real ids and sizes (MQTT-fed, static and MAVLink-fed alike), between snapshots as
@@ -40,7 +40,6 @@ radius).
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,12 +48,14 @@ import numpy as np
 
 from companion.config import config_dir
 from companion.errors import ConfigError
+from companion.mission.models import Mission, load_mission
+from companion.mission.world import World
 from companion.planner.limits import GRAVITY_MPS2, GeofenceConfig, LimitsConfig
 from companion.planner.paths import build_path
+from companion.records import DIAGNOSTIC_NAMES
 from companion.report.data import FlightData, FloatArray, ObstacleTrack
-from companion.scenario.models import Scenario, load_scenario, resolve_scenario_path
-from companion.scenario.world import World
 from companion.settings import load_companion_config
+from companion.tlogread import resolve_mission
 
 __all__ = [
     "ReportConfig",
@@ -68,9 +69,8 @@ __all__ = [
     "tilt_at_positions",
 ]
 
-_GAINS = (("k_a", "FPID_KA"), ("k_b", "FPID_KB"), ("zeta", "FPID_ZETA"))
-#: a mission name from a log is looked up only as a plain file name under configs/scenarios
-_MISSION_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+#: the gains the summary reports: (label, the companion's diagnostic name)
+_GAINS = (("k_a", DIAGNOSTIC_NAMES[0]), ("k_b", DIAGNOSTIC_NAMES[1]), ("zeta", DIAGNOSTIC_NAMES[2]))
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,7 +78,7 @@ class ReportConfig:
     """What the configuration adds to the log (module notes)."""
 
     source: str  # what it came from, for the report's notes
-    scenario: Scenario | None
+    scenario: Mission | None
     limits: LimitsConfig | None
     vehicle_radius_m: float
     explicit: bool
@@ -89,26 +89,6 @@ class ReportConfig:
         return self.scenario.workspace if self.scenario is not None and self.draw_path else None
 
 
-def resolve_mission(name: str) -> tuple[Scenario | None, str]:
-    """The scenario a log's mission record names, and where it came from; or None and why
-    not. Only ``configs/scenarios/<name>.toml`` is looked at (the name comes from a file)."""
-    if not _MISSION_NAME.fullmatch(name) or name.endswith(".toml"):
-        return None, "not a plain scenario name"
-    folder = (config_dir() / "scenarios").resolve()
-    path = resolve_scenario_path(name).resolve()
-    if path.parent != folder:
-        return None, "not a plain scenario name"
-    if not path.is_file():
-        return None, f"no {path}"
-    try:
-        sc = load_scenario(path)
-    except ConfigError as exc:
-        return None, f"{path} does not load ({exc})"
-    if sc.name != name:
-        return None, f"{path} is scenario {sc.name!r}, not {name!r}"
-    return sc, str(path)
-
-
 def load_report_config(
     path: str | Path | None, *, recorded_by_companion: bool, mission: str | None = None
 ) -> tuple[ReportConfig, list[str]]:
@@ -117,7 +97,7 @@ def load_report_config(
     notes: list[str] = []
     if path is not None:
         cfg = load_companion_config(path)
-        sc = load_scenario(cfg.mission.scenario)
+        sc = load_mission(cfg.mission.scenario)
         src = f"{path} (scenario {sc.name})"
         if mission is not None and mission != sc.name:
             notes.append(
@@ -141,7 +121,7 @@ def load_report_config(
     default = config_dir() / "companion.toml"
     try:
         cfg = load_companion_config(default)
-        sc = load_scenario(cfg.mission.scenario)
+        sc = load_mission(cfg.mission.scenario)
     except ConfigError as exc:
         notes.append(f"default configuration not loaded ({exc}): no limits or nominal path drawn")
         return ReportConfig("none", None, None, 0.0, False, False), notes

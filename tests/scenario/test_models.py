@@ -8,7 +8,7 @@ import pytest
 
 from companion.cli import main
 from companion.errors import ConfigError
-from companion.scenario.models import load_scenario
+from sim_bridge.scenario import load_scenario
 
 SHIPPED = ["paper", "trap", "crossing", "forest"]
 

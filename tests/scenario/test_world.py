@@ -8,9 +8,9 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from companion.mission.models import ObstacleConfig
+from companion.mission.world import World
 from companion.planner.limits import GeofenceConfig
-from companion.scenario.models import ObstacleConfig
-from companion.scenario.world import World
 
 WS = GeofenceConfig(radius_m=20.0, min_altitude_m=2.0, max_altitude_m=20.0, margin_m=1.0)
 

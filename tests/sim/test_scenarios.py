@@ -7,8 +7,8 @@ import json
 import pytest
 
 from companion.cli import main
-from companion.scenario.models import load_scenario
-from companion.sim.runner import run_scenario
+from sim_bridge.runner import run_scenario
+from sim_bridge.scenario import load_scenario
 
 SIM_KEYS = {
     "scenario",
@@ -47,18 +47,18 @@ def test_paper_has_repeated_close_passes_to_every_obstacle(paper_fpid):
     """Figs 9-12: the distance to each obstacle dips again and again."""
     import numpy as np
 
-    from companion.scenario.world import World
+    from companion.mission.world import World
 
     sc = load_scenario("paper")
     tr = paper_fpid.trace
     world = World(sc.obstacles, sc.workspace)
-    dists = {o.id: [] for o in sc.obstacles}
+    dists: dict[str, list[float]] = {o.id: [] for o in sc.obstacles}
     for t, p in zip(tr.t_s, tr.position, strict=True):
         world.advance_to(t)
-        for oid, d in zip(
+        for oid, dist in zip(
             world.snapshot().ids, world.snapshot().surface_distances(*p), strict=True
         ):
-            dists[oid].append(d)
+            dists[oid].append(dist)
     for oid, samples in dists.items():
         d = np.array(samples)
         close = d < 8.0

@@ -14,9 +14,9 @@ import math
 
 import numpy as np
 
+from companion.mission.models import BouncingMotion, CircularMotion, LinearMotion, ObstacleConfig
 from companion.planner.limits import GeofenceConfig
 from companion.planner.types import ObstacleSet
-from companion.scenario.models import BouncingMotion, CircularMotion, LinearMotion, ObstacleConfig
 
 __all__ = ["World"]
 

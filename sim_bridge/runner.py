@@ -18,19 +18,17 @@ from typing import Any, Literal
 
 import numpy as np
 
-from companion.planner.paths import build_path
-from companion.planner.planner import Planner
+from companion.mission.metrics import FlightMetrics
+from companion.mission.world import World
+from companion.planner.build import PlannerKind, build_planner
 from companion.planner.types import VehicleState
-from companion.scenario.metrics import FlightMetrics
-from companion.scenario.models import Scenario
-from companion.scenario.world import World
 from sim_bridge.plant import NAN3, Plant, TargetLocalNed
+from sim_bridge.scenario import Scenario
 from sim_bridge.vehicle.pointmass import PointMassPlant
 from sim_bridge.wind import build_wind
 
 __all__ = ["PlannerKind", "PlantKind", "SimResult", "Trace", "build_planner", "run_scenario"]
 
-PlannerKind = Literal["fpid", "classic"]
 PlantKind = Literal["pointmass", "quadrotor"]
 
 
@@ -54,21 +52,6 @@ class Trace:
 class SimResult:
     metrics: dict[str, Any]
     trace: Trace | None = None
-
-
-def build_planner(
-    scenario: Scenario, kind: PlannerKind | None = None, *, fis_cache_dir: Path | None = None
-) -> Planner:
-    """The scenario's planner (or the one ``kind`` asks for), fuzzy system compiled/cached."""
-    cfg = scenario.planner
-    if kind is not None and kind != cfg.kind:
-        cfg = cfg.model_copy(update={"kind": kind})
-    fis = None
-    if cfg.kind == "fpid":
-        from companion.planner.fuzzy import compile_fis, load_fuzzy_config  # noqa: PLC0415
-
-        fis = compile_fis(load_fuzzy_config(cfg.fuzzy_path()), cache_dir=fis_cache_dir)
-    return Planner(cfg, scenario.limits, scenario.workspace, build_path(scenario.path), fis)
 
 
 def _build_plant(scenario: Scenario, plant: PlantKind) -> Plant:

@@ -47,9 +47,9 @@ def _pymavlink_parse(path: Path) -> tuple[float, int]:
 
 
 def bench_replay(path: Path, *, quick: bool = False) -> dict[str, float]:
-    from companion.scenario.models import load_scenario  # noqa: PLC0415
+    from companion.planner.build import build_planner  # noqa: PLC0415
     from companion.settings import load_companion_config  # noqa: PLC0415
-    from companion.sim.runner import build_planner  # noqa: PLC0415
+    from sim_bridge.scenario import load_scenario  # noqa: PLC0415
 
     cfg = load_companion_config(None, environ={})
     scenario = load_scenario(cfg.mission.scenario)

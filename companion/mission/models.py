@@ -1,16 +1,21 @@
-"""Scenario files: ``configs/scenarios/*.toml``, validated with pydantic (extra="forbid").
+"""Mission files, validated with pydantic (extra="forbid").
 
-A scenario is everything needed to fly one mission in simulation: the workspace (the
-geofence), the nominal path, the obstacles (static, or moving: linear, circular, bouncing
-inside the workspace), the wind, the vehicle limits, the planner and its settings, the
-duration and the seed. :func:`load_scenario` names the field and the rule that a bad file
-breaks.
+A mission is what the companion flies: the workspace (the geofence), the vehicle limits,
+the nominal path, the obstacles it knows of from its configuration (static, or declared
+movers: linear, circular, bouncing inside the workspace, for which it expects a feed) and
+the planner with its settings. :func:`load_mission` names the field and the rule that a
+bad file breaks.
+
+Mission files live in ``configs/scenarios/``: a simulation scenario (``sim_bridge.scenario``)
+is a mission plus the fields only a simulator reads (:data:`SIMULATION_FIELDS`: wind, the
+point-mass plant, the seed, the duration, the initial position). The daemon reads such a
+file as a mission and leaves those fields to the simulator.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -18,17 +23,17 @@ from companion.config import StrictModel, config_dir, read_toml, validate_model
 from companion.planner.limits import GeofenceConfig, LimitsConfig
 from companion.planner.paths import PathConfig, build_path
 from companion.planner.planner import PlannerConfig
-from sim_bridge.vehicle.pointmass import PointMassConfig
-from sim_bridge.wind import WindConfig
 
 __all__ = [
+    "SIMULATION_FIELDS",
     "BouncingMotion",
     "CircularMotion",
     "LinearMotion",
+    "Mission",
     "ObstacleConfig",
-    "Scenario",
-    "load_scenario",
-    "resolve_scenario_path",
+    "load_mission",
+    "mission_data",
+    "resolve_mission_path",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -75,23 +80,25 @@ class ObstacleConfig(StrictModel):
         return self.motion is not None
 
 
-class Scenario(StrictModel):
+#: the top-level fields of a scenario file that only a simulator reads (sim_bridge's
+#: Scenario adds exactly these to the Mission; a test holds the two to it)
+SIMULATION_FIELDS = frozenset(
+    {"seed", "duration_s", "initial_position_ned_m", "wind", "point_mass"}
+)
+
+
+class Mission(StrictModel):
     name: str = Field(min_length=1)
     description: str = ""
-    seed: int = Field(0, ge=0)
-    duration_s: float = Field(gt=0, le=86_400, description="time limit, s")
     goal_tolerance_m: float = Field(2.0, gt=0, description="end-of-path tolerance, m")
-    initial_position_ned_m: Vec3 | None = Field(None, description="default: the path start")
     workspace: GeofenceConfig = GeofenceConfig()
     limits: LimitsConfig = LimitsConfig()
     path: PathConfig
     obstacles: list[ObstacleConfig] = Field(default_factory=list)
-    wind: WindConfig = WindConfig()
     planner: PlannerConfig = PlannerConfig()
-    point_mass: PointMassConfig = PointMassConfig()
 
     @model_validator(mode="after")
-    def _consistent(self) -> Scenario:
+    def _consistent(self) -> Mission:
         ids = [o.id for o in self.obstacles]
         dup = sorted({i for i in ids if ids.count(i) > 1})
         if dup:
@@ -111,22 +118,29 @@ class Scenario(StrictModel):
         return self
 
     def start_position(self) -> Vec3:
-        if self.initial_position_ned_m is not None:
-            return self.initial_position_ned_m
+        """Where the flight starts: the nominal path's start."""
         return build_path(self.path).sample(0.0)[0]
 
 
-def resolve_scenario_path(name_or_path: str | Path) -> Path:
-    """A scenario by file path, or by name from ``configs/scenarios/NAME.toml``."""
+def resolve_mission_path(name_or_path: str | Path) -> Path:
+    """A mission (or scenario) by file path, or by name from ``configs/scenarios/NAME.toml``."""
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists() or len(p.parts) > 1:
         return p
     return config_dir() / "scenarios" / f"{p.name}.toml"
 
 
-def load_scenario(name_or_path: str | Path) -> Scenario:
-    path = resolve_scenario_path(name_or_path)
+def mission_data(name_or_path: str | Path) -> tuple[Path, dict[str, Any]]:
+    """The file's path and its TOML table, ``name`` defaulting to the file's stem."""
+    path = resolve_mission_path(name_or_path)
     data = read_toml(path)
     if "name" not in data:
         data["name"] = path.stem
-    return validate_model(Scenario, data, str(path))
+    return path, data
+
+
+def load_mission(name_or_path: str | Path) -> Mission:
+    """The mission of a mission or scenario file (the simulation fields left out)."""
+    path, data = mission_data(name_or_path)
+    mission = {k: v for k, v in data.items() if k not in SIMULATION_FIELDS}
+    return validate_model(Mission, mission, str(path))

@@ -15,11 +15,12 @@ from typing import Any
 
 import numpy as np
 
-from companion.planner.fuzzy import benchmark_fuzzy, load_fuzzy_config
+from companion.fuzzy import benchmark_fuzzy, load_fuzzy_config
+from companion.planner.build import build_planner
 from companion.planner.planner import Planner
 from companion.planner.types import ObstacleSet, VehicleState
-from companion.scenario.models import Scenario, load_scenario
-from companion.sim.runner import build_planner, run_scenario
+from sim_bridge.runner import run_scenario
+from sim_bridge.scenario import Scenario, load_scenario
 
 _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 _REPLAY_LOG = "ardupilot_copter_real_flight_2015.tlog"
@@ -133,23 +134,28 @@ def run_bench(*, quick: bool = False, scenario: Scenario | None = None) -> dict[
         )
     out["sitl_lockstep_realtime_factor"] = bench_sitl_lockstep(20.0 if quick else 800.0)
     out.update(bench_daemon(quick=quick))
-    from companion.replay.bench import bench_replay  # noqa: PLC0415
+    from fpid_harness.replay_bench import bench_replay  # noqa: PLC0415
 
     logs = _PROJECT_ROOT / "tests" / "data" / "tlogs"
     # the real 2015 flight (75,477 messages); quick: the short mixed v1/v2 SITL log
-    log = "ardupilot_copter_sitl_mixed_v1_v2.tlog" if quick else _REPLAY_LOG
-    out.update(bench_replay(logs / log, quick=quick))
+    log = logs / ("ardupilot_copter_sitl_mixed_v1_v2.tlog" if quick else _REPLAY_LOG)
+    if log.is_file():
+        out.update(bench_replay(log, quick=quick))
+    else:  # an installed wheel: the real logs are in the source checkout only
+        out["replay_msgs_per_s"] = None
+        out["replay_vs_pymavlink"] = None
+        out["replay_problems"] = [f"no {log.name}: the replay figures need a source checkout"]
     out["machine"] = machine_info()
     return out
 
 
 def bench_daemon(*, quick: bool = False) -> dict[str, Any]:
-    """The daemon's figures: real-time latency and CPU (companion.bench_daemon), and the
+    """The daemon's figures: real-time latency and CPU (fpid_harness.bench_daemon), and the
     wall time of the paper demo in lockstep (quick: its first 40 s only)."""
     import tempfile  # noqa: PLC0415
 
-    from companion.bench_daemon import bench_daemon_realtime  # noqa: PLC0415
-    from companion.demo import run_demo  # noqa: PLC0415
+    from fpid_harness.bench_daemon import bench_daemon_realtime  # noqa: PLC0415
+    from fpid_harness.demo import run_demo  # noqa: PLC0415
 
     out: dict[str, Any] = {}
     rt = bench_daemon_realtime(window_s=3.0) if quick else bench_daemon_realtime()

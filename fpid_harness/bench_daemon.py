@@ -40,13 +40,13 @@ from typing import Any, Self
 
 import numpy as np
 
-from companion.demo import free_udp_port, write_companion_toml
-from companion.io.mosquitto import MosquittoBroker, find_mosquitto
 from companion.io.tlog import LINK_RECEIVED, LINK_SENT, iter_tlog
 from companion.link.codec import MavlinkCodec
 from companion.obstacles.record import ObstacleRecordReader
 from companion.obstacles.schema import ObstacleFeed, encode_payload
 from companion.planner.types import ObstacleSet
+from fpid_harness.demo import free_udp_port, write_companion_toml
+from fpid_harness.mosquitto import MosquittoBroker, find_mosquitto
 
 __all__ = ["bench_daemon_realtime", "latency_from_tlog", "moving_obstacles"]
 
@@ -185,7 +185,7 @@ def bench_daemon_realtime(
     binary = find_mosquitto()
     if binary is None:
         return {"error": "no mosquitto binary (apt-get install mosquitto)"}
-    from companion.scenario.models import resolve_scenario_path  # noqa: PLC0415
+    from sim_bridge.scenario import resolve_scenario_path  # noqa: PLC0415
 
     scenario = resolve_scenario_path("paper").resolve()
     with tempfile.TemporaryDirectory(prefix="fpid-bench-daemon-") as tmp:

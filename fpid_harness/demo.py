@@ -21,6 +21,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -29,11 +30,11 @@ import numpy as np
 from companion.io.tlog import LINK_SENT, iter_tlog
 from companion.io.udp import udp_port_bound
 from companion.link.codec import MavlinkCodec
+from companion.mission.metrics import FlightMetrics
+from companion.mission.world import World
 from companion.planner.paths import build_path
 from companion.planner.types import Setpoint
-from companion.scenario.metrics import FlightMetrics
-from companion.scenario.models import Scenario, load_scenario, resolve_scenario_path
-from companion.scenario.world import World
+from sim_bridge.scenario import Scenario, load_scenario, resolve_scenario_path
 
 __all__ = [
     "broker_reachable",
@@ -129,7 +130,7 @@ def _port_bound(port: int) -> bool:
 
 def broker_reachable(url: str, timeout_s: float = 1.0) -> bool:
     """Does something accept TCP at the broker URL's host and port?"""
-    from sim_bridge.io.mqtt import parse_broker_url  # noqa: PLC0415
+    from companion.io.mqtt_base import parse_broker_url  # noqa: PLC0415
 
     b = parse_broker_url(url)
     try:
@@ -139,71 +140,100 @@ def broker_reachable(url: str, timeout_s: float = 1.0) -> bool:
         return False
 
 
+class _FlightFromTlog:
+    """The metrics' inputs gathered from a tlog's messages, in the order they were logged:
+    the setpoints and tracking error the companion sent, the attitude and positions the
+    autopilot reported (each position recorded with the latest of the others)."""
+
+    def __init__(self, scenario: Scenario, vehicle_radius_m: float) -> None:
+        self.scenario = scenario
+        self.world = World(scenario.obstacles, scenario.workspace)
+        self.metrics = FlightMetrics(
+            tuple(o.id for o in scenario.obstacles),
+            scenario.limits,
+            scenario.workspace,
+            vehicle_radius_m,
+        )
+        self.end = build_path(scenario.path).end_point
+        self.sent = 0
+        self.first_sp_us: int | None = None
+        self.last_sp_us = 0
+        self.tilt = 0.0
+        self.last_v: np.ndarray | None = None
+        self.last_t = -1.0
+        self.last_sp = Setpoint(0.0, np.zeros(3), np.zeros(3))
+        self.track_e = 0.0
+        self.completed = False
+        self.t_end = 0.0
+        #: the messages read, by (sent by the companion?, type)
+        self.handlers: dict[tuple[bool, str], Callable[[Any], None]] = {
+            (True, "SET_POSITION_TARGET_LOCAL_NED"): self._setpoint,
+            (True, "NAMED_VALUE_FLOAT"): self._named_float,
+            (False, "ATTITUDE"): self._attitude,
+            (False, "LOCAL_POSITION_NED"): self._position,
+        }
+
+    def _setpoint(self, msg: Any) -> None:
+        self.sent += 1
+        stamp_us = int(msg.time_boot_ms) * 1000  # the vehicle's (simulated) clock
+        self.first_sp_us = stamp_us if self.first_sp_us is None else self.first_sp_us
+        self.last_sp_us = stamp_us
+        vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+        acc = np.array([msg.afx, msg.afy, msg.afz], dtype=np.float64)
+        acc[~np.isfinite(acc)] = 0.0
+        self.last_sp = Setpoint(msg.time_boot_ms / 1000.0, vel, acc)
+
+    def _named_float(self, msg: Any) -> None:
+        if msg.name == "FPID_EM":
+            self.track_e = float(msg.value)
+
+    def _attitude(self, msg: Any) -> None:
+        self.tilt = math.acos(max(-1.0, min(1.0, math.cos(msg.roll) * math.cos(msg.pitch))))
+
+    def _position(self, msg: Any) -> None:
+        t = msg.time_boot_ms / 1000.0
+        if t <= self.last_t:
+            return
+        p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
+        v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
+        a = np.zeros(3) if self.last_v is None else (v - self.last_v) / (t - self.last_t)
+        self.world.advance_to(t)
+        if self.sent:  # the flight: from the first setpoint on
+            self.metrics.record(
+                t, p, v, a, self.tilt, self.world.snapshot(), self.last_sp, self.track_e
+            )
+            if math.dist(p.tolist(), self.end) <= self.scenario.goal_tolerance_m:
+                self.completed = True
+        self.last_v, self.last_t, self.t_end = v, t, t
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "scenario": self.scenario.name,
+            "planner": self.scenario.planner.kind,
+            "duration_s": round(self.t_end, 3),
+            "completed": self.completed,
+        }
+        out.update(self.metrics.summary())
+        first = self.first_sp_us
+        span_s = (self.last_sp_us - first) / 1e6 if first is not None else 0.0
+        out["setpoints_sent"] = self.sent
+        out["setpoint_rate_hz"] = round(self.sent / span_s, 2) if span_s > 0 else 0.0
+        return out
+
+
 def metrics_from_tlog(path: Path, scenario: Scenario, vehicle_radius_m: float) -> dict[str, Any]:
-    """The flight's metrics from its tlog and scenario (see :mod:`companion.scenario.metrics`)."""
+    """The flight's metrics from its tlog and scenario (see :mod:`companion.mission.metrics`)."""
     codec = MavlinkCodec(system_id=250, component_id=250)
-    world = World(scenario.obstacles, scenario.workspace)
-    metrics = FlightMetrics(
-        tuple(o.id for o in scenario.obstacles),
-        scenario.limits,
-        scenario.workspace,
-        vehicle_radius_m,
-    )
-    end = build_path(scenario.path).end_point
-    sent = 0
-    first_sp_us: int | None = None
-    last_sp_us = 0
-    tilt = 0.0
-    last_v: np.ndarray | None = None
-    last_t = -1.0
-    last_sp = Setpoint(0.0, np.zeros(3), np.zeros(3))
-    track_e = 0.0
-    completed = False
-    t_end = 0.0
+    flight = _FlightFromTlog(scenario, vehicle_radius_m)
+    handlers = flight.handlers
     for rec in iter_tlog(path):
         msg = codec.receive_frame(rec.frame)
         if msg is None:
             continue
-        name = msg.get_type()
-        if rec.link == LINK_SENT:
-            if name == "SET_POSITION_TARGET_LOCAL_NED":
-                sent += 1
-                stamp_us = int(msg.time_boot_ms) * 1000  # the vehicle's (simulated) clock
-                first_sp_us = stamp_us if first_sp_us is None else first_sp_us
-                last_sp_us = stamp_us
-                vel = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-                acc = np.array([msg.afx, msg.afy, msg.afz], dtype=np.float64)
-                acc[~np.isfinite(acc)] = 0.0
-                last_sp = Setpoint(msg.time_boot_ms / 1000.0, vel, acc)
-            elif name == "NAMED_VALUE_FLOAT" and msg.name == "FPID_EM":
-                track_e = float(msg.value)
-            continue
-        if name == "ATTITUDE":
-            tilt = math.acos(max(-1.0, min(1.0, math.cos(msg.roll) * math.cos(msg.pitch))))
-        elif name == "LOCAL_POSITION_NED":
-            t = msg.time_boot_ms / 1000.0
-            if t <= last_t:
-                continue
-            p = np.array([msg.x, msg.y, msg.z], dtype=np.float64)
-            v = np.array([msg.vx, msg.vy, msg.vz], dtype=np.float64)
-            a = np.zeros(3) if last_v is None else (v - last_v) / (t - last_t)
-            world.advance_to(t)
-            if sent:  # the flight: from the first setpoint on
-                metrics.record(t, p, v, a, tilt, world.snapshot(), last_sp, track_e)
-                if math.dist(p.tolist(), end) <= scenario.goal_tolerance_m:
-                    completed = True
-            last_v, last_t, t_end = v, t, t
-    out: dict[str, Any] = {
-        "scenario": scenario.name,
-        "planner": scenario.planner.kind,
-        "duration_s": round(t_end, 3),
-        "completed": completed,
-    }
-    out.update(metrics.summary())
-    span_s = (last_sp_us - first_sp_us) / 1e6 if first_sp_us is not None else 0.0
-    out["setpoints_sent"] = sent
-    out["setpoint_rate_hz"] = round(sent / span_s, 2) if span_s > 0 else 0.0
-    return out
+        handler = handlers.get((rec.link == LINK_SENT, msg.get_type()))
+        if handler is not None:
+            handler(msg)
+    return flight.summary()
 
 
 def run_demo(

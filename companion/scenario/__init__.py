@@ -1,1 +1,0 @@
-"""Scenarios (pure): workspace, path, obstacles and their motion, wind, limits; metrics."""
