@@ -6,7 +6,11 @@ An :class:`Engagement` is driven by ``handle(msg, now_s)`` (every received messa
 ``tick(now_s)`` (often: each control tick) and a few API calls; it never reads a clock or
 touches a socket. What it wants sent is queued as pymavlink message objects and taken with
 :meth:`~Engagement.drain`. It owns a :class:`~companion.link.vehicle.VehicleTracker`
-(``.vehicle``) that every received message also feeds.
+(``.vehicle``) that every received message also feeds, a
+:class:`~companion.link.commands.CommandClient` (``.commands``: COMMAND_LONG out, COMMAND_ACK
+in) and the :class:`~companion.link.streams.TelemetryStreams` (``.streams``) that ask for
+telemetry through it. What happens is recorded as typed :class:`EngageEvent` values (a
+:class:`EngageEventKind` and the text of a log line), taken with :meth:`drain_events`.
 
 States (:class:`EngageState`) and transitions::
 
@@ -24,28 +28,28 @@ States (:class:`EngageState`) and transitions::
     any step -- DENIED / FAILED / UNSUPPORTED, retries spent, takeoff timeout --> FAILED
     any state but HELD/FAILED -- autopilot lost (silent for link_timeout_s) --> DISCOVERING
 
+The state logic is data: each state has its handler (a state -> bound method table), run
+after the rules every state but DISCOVERING keeps first (link lost or back, the telemetry
+watchdog, a pending confirmation, a takeover). Each step of a SEQUENCE has a goal (a table)
+and may have a start (a table: the command it sends).
+
 Rules this file keeps:
 
 * The companion's HEARTBEAT goes out at ``heartbeat_rate_hz`` from the first tick
   (MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID).
-* Commands go one at a time (MAVLink's command protocol cannot tell two in-flight commands
-  with the same id apart, and SET_MESSAGE_INTERVAL is sent once per message). Each waits
-  ``command_timeout_s`` for a COMMAND_ACK with its command id, from the autopilot, addressed
-  to us (or broadcast); no ACK: re-sent up to ``command_retries`` times with ``confirmation``
-  incremented. TEMPORARILY_REJECTED: re-sent (confirmation 0, a new attempt) after a back-off
-  that doubles from ``rejected_backoff_s`` to ``rejected_backoff_max_s``, at most
-  ``rejected_retries`` times. IN_PROGRESS: keep waiting. DENIED, FAILED, UNSUPPORTED: the
-  attempt ends with the result as reason.
+* Commands go one at a time through the command client (:mod:`companion.link.commands`:
+  ACK matching, ``command_timeout_s``, re-sends, the TEMPORARILY_REJECTED back-off,
+  IN_PROGRESS). The engagement's own commands (arm, takeoff, mode) go ahead of telemetry
+  requests; a takeover or a failure drops them, never the telemetry requests; a lost link
+  drops everything.
 * A mode change is judged by the HEARTBEAT, not the ACK: PX4 answers DO_SET_MODE twice (an
-  immediate ACCEPTED from its MAVLink receiver, then the commander's real result), so an
-  ACCEPTED only starts a wait (``mode_confirm_timeout_s``) for a HEARTBEAT in the mode; a
-  later rejection ends it. A HEARTBEAT in the mode completes the step even if every ACK
-  was lost.
-* Telemetry is asked for with SET_MESSAGE_INTERVAL (ArduPilot sends nothing but HEARTBEAT
-  until asked). A request the autopilot ignores is retried every ``telemetry_retry_s``; one it
-  refuses (UNSUPPORTED/DENIED/FAILED) is given up with an event. A stream that was flowing and
-  stops (silent for ``telemetry_stale_periods`` periods, at least ``telemetry_stale_min_s``)
-  is asked for again, at most once per ``telemetry_retry_s``.
+  immediate ACCEPTED from its MAVLink receiver, then the commander's real result), so the
+  mode request is a command whose confirmation is a HEARTBEAT in the mode: an ACCEPTED only
+  starts a wait (``mode_confirm_timeout_s``) for it; a later rejection ends it. A HEARTBEAT
+  in the mode completes the step even if every ACK was lost.
+* Telemetry is asked for with SET_MESSAGE_INTERVAL (:mod:`companion.link.streams`: the
+  retry every ``telemetry_retry_s``, the give-up on refusal, the stale-stream watchdog);
+  CONFIGURING ends when every request is ACKed or refused.
 * Arming and takeoff: only with ``allow_arm`` / ``allow_takeoff``. The companion arms only to
   take off (a vehicle armed on the ground and left idle is a hazard, and autopilots disarm it),
   so a landed vehicle needs ``allow_takeoff`` and, when disarmed, ``allow_arm``; otherwise the
@@ -68,14 +72,14 @@ Rules this file keeps:
   holds until the next HEARTBEAT shows OFFBOARD and the planner's setpoints resume. With the
   keep-alive off, :meth:`resume` is the only way back on PX4.
 * The daemon calls :meth:`setpoint` every control tick with the planner's setpoint; it
-  returns the message queued (the setpoint, a BRAKE_HOLD in its place, or None).
+  returns the message queued (the setpoint, a BRAKE_HOLD in its place, or None), encoded by
+  :func:`~companion.link.setpoints.setpoint_message`.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Final
@@ -84,6 +88,26 @@ from pydantic import Field, field_validator
 
 from companion.config import StrictModel
 from companion.link.codec import MavMessage, build_message, dialect, message_names
+from companion.link.commands import (
+    Command,
+    CommandClient,
+    CommandKind,
+    CommandNote,
+    CommandNoteKind,
+    CommandResult,
+)
+from companion.link.setpoints import (
+    BRAKE_HOLD_TYPE_MASK,
+    TYPE_MASK_POSITION_IGNORE,
+    setpoint_message,
+)
+from companion.link.streams import (
+    DEFAULT_TELEMETRY_RATES_HZ,
+    TELEMETRY_NOT_FOR,
+    StreamNote,
+    StreamNoteKind,
+    TelemetryStreams,
+)
 from companion.link.vehicle import AutopilotKind, VehicleTracker
 from companion.planner.types import Setpoint, SetpointMode
 
@@ -97,23 +121,14 @@ __all__ = [
     "TYPE_MASK_POSITION_IGNORE",
     "EngageConfig",
     "EngageEvent",
+    "EngageEventKind",
     "EngageState",
     "Engagement",
     "setpoint_message",
 ]
 
 _D = dialect
-_MSG_COMMAND_ACK = int(dialect.MAVLINK_MSG_ID_COMMAND_ACK)
-MAV_RESULT_ACCEPTED: Final = int(_D.MAV_RESULT_ACCEPTED)
-MAV_RESULT_TEMPORARILY_REJECTED: Final = int(_D.MAV_RESULT_TEMPORARILY_REJECTED)
-MAV_RESULT_IN_PROGRESS: Final = int(_D.MAV_RESULT_IN_PROGRESS)
-_RESULT_NAMES: Final = {int(k): str(e.name) for k, e in _D.enums["MAV_RESULT"].items()}
-
-CMD_SET_MESSAGE_INTERVAL: Final = int(_D.MAV_CMD_SET_MESSAGE_INTERVAL)
-CMD_DO_SET_MODE: Final = int(_D.MAV_CMD_DO_SET_MODE)
-CMD_ARM_DISARM: Final = int(_D.MAV_CMD_COMPONENT_ARM_DISARM)
-CMD_NAV_TAKEOFF: Final = int(_D.MAV_CMD_NAV_TAKEOFF)
-_WATCHDOG_PERIOD_S: Final = 0.1  # the telemetry watchdog looks at most this often, s
+_BRAKE: Final = SetpointMode.BRAKE_HOLD
 
 
 class EngageState(enum.StrEnum):
@@ -156,35 +171,16 @@ MODE_REQUEST: Final[dict[AutopilotKind, tuple[float, float, float]]] = {
     AutopilotKind.ARDUPILOT: (float(_D.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), 4.0, 0.0),  # GUIDED
 }
 
-#: Requested telemetry an autopilot does not have (PX4 has no ardupilotmega WIND or
-#: EKF_STATUS_REPORT; ArduPilot reports WIND, not WIND_COV).
-TELEMETRY_NOT_FOR: Final[dict[AutopilotKind, frozenset[str]]] = {
-    AutopilotKind.PX4: frozenset({"WIND", "EKF_STATUS_REPORT"}),
-    AutopilotKind.ARDUPILOT: frozenset({"WIND_COV"}),
+#: The event text of entering each step.
+_STEP_TEXT: Final = {
+    _S.ARMING: "arming",
+    _S.TAKEOFF: "taking off",
+    _S.STREAMING_PRE: "streaming setpoints before the mode request",
+    _S.REQUESTING_MODE: "requesting the companion's mode",
 }
 
-#: Message -> rate (Hz) asked for. Why these rates:
-#: LOCAL_POSITION_NED 50: the planner's input; one per 50 Hz control tick, and the
-#: lockstep clock (every setpoint answers one position). ATTITUDE 10: yaw for the state and
-#: logs; the control loop does not close on it. GLOBAL_POSITION_INT 5: WGS84 obstacle feeds
-#: and logs. EXTENDED_SYS_STATE 2: the landed state gates takeoff and engagement (a 0.5 s
-#: lag is fine). GPS_RAW_INT 2, EKF_STATUS_REPORT 2: readiness (ArduPilot) and health.
-#: HOME_POSITION 1: changes rarely; its age shows it is still known. WIND/WIND_COV 1,
-#: SYS_STATUS 1, BATTERY_STATUS 1: slow, for the logs and battery checks. About 75 msg/s,
-#: some 3 kB/s: fine on a 57600 baud radio (5.7 kB/s) as on UDP.
-DEFAULT_TELEMETRY_RATES_HZ: Final[dict[str, float]] = {
-    "LOCAL_POSITION_NED": 50.0,
-    "ATTITUDE": 10.0,
-    "HOME_POSITION": 1.0,
-    "EXTENDED_SYS_STATE": 2.0,
-    "GLOBAL_POSITION_INT": 5.0,
-    "GPS_RAW_INT": 2.0,
-    "EKF_STATUS_REPORT": 2.0,
-    "WIND_COV": 1.0,
-    "WIND": 1.0,
-    "SYS_STATUS": 1.0,
-    "BATTERY_STATUS": 1.0,
-}
+#: The engagement's own commands: dropped on a takeover or a failure (telemetry requests stay).
+_ENGAGEMENT_COMMANDS: Final = frozenset({CommandKind.ARM, CommandKind.TAKEOFF, CommandKind.MODE})
 
 
 class EngageConfig(StrictModel):
@@ -231,129 +227,57 @@ class EngageConfig(StrictModel):
         return v
 
 
+class EngageEventKind(enum.StrEnum):
+    """What an :class:`EngageEvent` reports."""
+
+    AUTOPILOT_FOUND = "autopilot_found"  # -> CONFIGURING
+    TELEMETRY_CONFIGURED = "telemetry_configured"  # -> WAITING_READY
+    VEHICLE_READY = "vehicle_ready"
+    WAITING_FOR_PILOT = "waiting_for_pilot"  # -> WAITING_PILOT
+    PILOT_FLEW_UP = "pilot_flew_up"  # the pilot has armed and taken off
+    STEP_STARTED = "step_started"  # -> a step of the SEQUENCE
+    ARMED = "armed"
+    TAKEOFF_ACCEPTED = "takeoff_accepted"
+    TAKEOFF_REACHED = "takeoff_reached"
+    MODE_CONFIRMED = "mode_confirmed"
+    ENGAGED = "engaged"  # -> ENGAGED, through the SEQUENCE
+    TAKEN_OVER = "taken_over"  # -> HELD
+    RE_ENGAGED = "re_engaged"  # HELD -> ENGAGED, following the pilot
+    RESUME_REQUESTED = "resume_requested"  # -> WAITING_READY
+    FAILED = "failed"  # -> FAILED
+    LINK_LOST = "link_lost"  # -> DISCOVERING, HELD, or noted in HELD / FAILED
+    LINK_BACK = "link_back"
+    COMMAND_UNCONFIRMED = "command_unconfirmed"  # ACCEPTED, not confirmed: re-sent
+    COMMAND_BACKING_OFF = "command_backing_off"  # TEMPORARILY_REJECTED: retried later
+    STREAM_UNANSWERED = "stream_unanswered"  # a telemetry request got no ACK: asked again
+    STREAM_REFUSED = "stream_refused"  # a telemetry request refused: given up
+    STREAM_STOPPED = "stream_stopped"  # a stream stopped: asked for again
+
+
+_E = EngageEventKind
+_FROM_COMMAND_NOTE: Final = {
+    CommandNoteKind.UNCONFIRMED: _E.COMMAND_UNCONFIRMED,
+    CommandNoteKind.BACKING_OFF: _E.COMMAND_BACKING_OFF,
+}
+_FROM_STREAM_NOTE: Final = {
+    StreamNoteKind.UNANSWERED: _E.STREAM_UNANSWERED,
+    StreamNoteKind.REFUSED: _E.STREAM_REFUSED,
+    StreamNoteKind.STOPPED: _E.STREAM_STOPPED,
+}
+
+
 @dataclass(frozen=True, slots=True)
 class EngageEvent:
-    """One thing worth a log line: when (companion clock), in which state, what."""
+    """One thing worth a log line: when (companion clock), in which state, what (``kind``),
+    in words (``text``). ``str()`` gives the log line (without the kind, as it always has)."""
 
     t_s: float
     state: EngageState
     text: str
+    kind: EngageEventKind
 
-
-# --------------------------------------------------------------------------- setpoints
-
-_TM = "POSITION_TARGET_TYPEMASK_"
-#: x, y, z ignored: the companion commands velocity + acceleration, never position.
-TYPE_MASK_POSITION_IGNORE: Final = int(
-    getattr(_D, _TM + "X_IGNORE") | getattr(_D, _TM + "Y_IGNORE") | getattr(_D, _TM + "Z_IGNORE")
-)
-_YAW_IGNORE: Final = int(getattr(_D, _TM + "YAW_IGNORE"))
-_YAW_RATE_IGNORE: Final = int(getattr(_D, _TM + "YAW_RATE_IGNORE"))
-#: Brake and hold: zero velocity and zero acceleration, position, yaw and yaw rate ignored
-#: (0b1100_0000_0111 = 3079). ArduCopter reads exactly this (VelAccel with zero targets, no
-#: yaw) as ModeGuided::init's "stop": brake to a standstill and hold there; PX4 runs its
-#: velocity controller to zero with the heading held.
-BRAKE_HOLD_TYPE_MASK: Final = TYPE_MASK_POSITION_IGNORE | _YAW_IGNORE | _YAW_RATE_IGNORE
-
-_FRAME_LOCAL_NED: Final = int(_D.MAV_FRAME_LOCAL_NED)
-_BRAKE: Final = SetpointMode.BRAKE_HOLD
-#: Beyond these a value is garbage, not a command (ArduCopter refuses |v| > 1000 m/s).
-_MAX_VELOCITY_MPS: Final = 1000.0
-_MAX_ACCEL_MPS2: Final = 1000.0
-_MAX_YAW_RATE_RPS: Final = 100.0
-
-
-def _sane(values: tuple[float, ...], limit: float) -> bool:
-    return all(math.isfinite(v) and abs(v) <= limit for v in values)
-
-
-def setpoint_message(
-    sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int
-) -> MavMessage:
-    """SET_POSITION_TARGET_LOCAL_NED for ``sp``, valid for PX4 and ArduPilot alike.
-
-    MAV_FRAME_LOCAL_NED, velocity + acceleration, position ignored. The type_mask keeps the
-    velocity and acceleration groups whole (ArduPilot ignores a group when any of its bits is
-    set; PX4 reads each axis): 1031 = position and yaw ignored (yaw rate commanded), 2055 =
-    position and yaw rate ignored (yaw commanded), 3079 = both ignored; both commanded: 7.
-    ``time_boot_ms`` is the vehicle time of the position ``sp`` was planned from (the lockstep
-    handshake of sim-bridge; uint32, so it wraps). Every field is finite: a BRAKE_HOLD
-    setpoint, or one with a non-finite or absurd velocity or acceleration, is sent as brake
-    and hold (:data:`BRAKE_HOLD_TYPE_MASK`); a non-finite yaw or yaw rate is not commanded.
-    """
-    vel = tuple(float(v) for v in sp.velocity_ned_mps)
-    acc = tuple(float(a) for a in sp.accel_ned_mps2)
-    yaw, rate = float(sp.yaw_rad), float(sp.yaw_rate_rps)
-    brake = (
-        sp.mode is SetpointMode.BRAKE_HOLD
-        or len(vel) != 3
-        or len(acc) != 3
-        or not _sane(vel, _MAX_VELOCITY_MPS)
-        or not _sane(acc, _MAX_ACCEL_MPS2)
-    )
-    if brake:
-        vel, acc = (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
-        mask = BRAKE_HOLD_TYPE_MASK
-        yaw = rate = 0.0
-    else:
-        mask = TYPE_MASK_POSITION_IGNORE
-        if math.isfinite(yaw):
-            yaw = math.remainder(yaw, math.tau)
-        else:
-            mask |= _YAW_IGNORE
-            yaw = 0.0
-        if not _sane((rate,), _MAX_YAW_RATE_RPS):
-            mask |= _YAW_RATE_IGNORE
-            rate = 0.0
-    return build_message(
-        "SET_POSITION_TARGET_LOCAL_NED",
-        time_boot_ms=int(time_boot_ms) & 0xFFFF_FFFF,
-        target_system=target_system,
-        target_component=target_component,
-        coordinate_frame=_FRAME_LOCAL_NED,
-        type_mask=mask,
-        x=0.0,
-        y=0.0,
-        z=0.0,
-        vx=vel[0],
-        vy=vel[1],
-        vz=vel[2],
-        afx=acc[0],
-        afy=acc[1],
-        afz=acc[2],
-        yaw=yaw,
-        yaw_rate=rate,
-    )
-
-
-# --------------------------------------------------------------------------- commands
-
-
-@dataclass(slots=True)
-class _Command:
-    """One command in the queue or in flight."""
-
-    purpose: str  # "arm", "takeoff", "mode", "interval LOCAL_POSITION_NED"
-    command: int
-    params: tuple[float, float, float, float, float, float, float]
-    confirm: Callable[[], bool] | None = None  # after ACCEPTED, wait until this holds
-    on_done: Callable[[bool, str, float], None] | None = None  # (ok, reason, now_s)
-    not_before_s: float = -math.inf
-    sends: int = 0  # transmissions of this attempt (confirmation = sends - 1)
-    rejections: int = 0
-    deadline_s: float = math.inf  # in flight: ACK (or confirmation) due by
-    accepted: bool = False
-
-
-@dataclass(slots=True)
-class _Stream:
-    name: str
-    msg_id: int
-    rate_hz: float
-    acked: bool = False
-    refused: bool = False
-    requested_s: float = -math.inf
-    queued: bool = False
+    def __str__(self) -> str:
+        return f"EngageEvent(t_s={self.t_s!r}, state={self.state!r}, text={self.text!r})"
 
 
 @dataclass(slots=True)
@@ -384,7 +308,8 @@ class Engagement:
         companion_system_id: int,
         companion_component_id: int,
     ) -> None:
-        self.config = config or EngageConfig()
+        cfg = config or EngageConfig()
+        self._config = cfg
         self.vehicle = VehicleTracker(
             companion_system_id=companion_system_id,
             companion_component_id=companion_component_id,
@@ -394,19 +319,72 @@ class Engagement:
         self.state = EngageState.DISCOVERING
         self.reason = "waiting for an autopilot HEARTBEAT"
         self.events: list[EngageEvent] = []
-        self.takeoff_altitude_m = self.config.takeoff_altitude_m
+        self.takeoff_altitude_m = cfg.takeoff_altitude_m
         self._out: list[MavMessage] = []
         self._next_heartbeat_s = -math.inf
-        self._cmd: _Command | None = None
-        self._queue: deque[_Command] = deque()
-        self._streams: dict[str, _Stream] = {}
-        self._watchdog_s = -math.inf  # when the telemetry watchdog last looked
+        v = self.vehicle
+        self.commands = CommandClient(
+            cfg,
+            system_id=companion_system_id,
+            component_id=companion_component_id,
+            peer=lambda: (v.system_id, v.component_id),
+            send=self._send,
+            on_note=self._command_note,
+        )
+        self.streams = TelemetryStreams(
+            cfg,
+            commands=self.commands,
+            message_age_s=v.message_age_s,
+            on_note=self._stream_note,
+        )
         self._flags = _Flags()
         self._sp = _Streaming()
         self._link_ok = False
-        self.commands_sent = 0
+        #: The state logic: each state's handler, run by :meth:`step` (module docstring).
+        self._handlers: dict[EngageState, Callable[[float], None]] = {
+            _S.DISCOVERING: self._discovering,
+            _S.CONFIGURING: self._configuring,
+            _S.WAITING_READY: self._waiting_ready,
+            _S.WAITING_PILOT: self._waiting_pilot,
+            _S.ARMING: self._run_step,
+            _S.TAKEOFF: self._taking_off,
+            _S.STREAMING_PRE: self._run_step,
+            _S.REQUESTING_MODE: self._run_step,
+            _S.ENGAGED: self._nothing,  # the takeover guard is all there is to do
+            _S.HELD: self._held,
+            _S.FAILED: self._nothing,  # until resume()
+        }
+        #: Each step's goal: once it holds, the sequence goes on.
+        self._goals: dict[EngageState, Callable[[float], bool]] = {
+            _S.ARMING: self._armed,
+            _S.TAKEOFF: self._took_off,
+            _S.STREAMING_PRE: self._pre_streamed,
+            _S.REQUESTING_MODE: self._in_mode,
+        }
+        #: What entering a step sends (STREAMING_PRE sends nothing: the daemon streams).
+        self._starts: dict[EngageState, Callable[[float], None]] = {
+            _S.ARMING: self._start_arming,
+            _S.TAKEOFF: self._start_takeoff,
+            _S.REQUESTING_MODE: self._start_mode_request,
+        }
 
     # ------------------------------------------------------------------ queries
+    @property
+    def config(self) -> EngageConfig:
+        return self._config
+
+    @config.setter
+    def config(self, config: EngageConfig) -> None:
+        """A new configuration, read from now on (by the commands and streams too)."""
+        self._config = config
+        self.commands.settings = config
+        self.streams.settings = config
+
+    @property
+    def commands_sent(self) -> int:
+        """COMMAND_LONGs sent so far, re-sends included."""
+        return self.commands.sent
+
     @property
     def engaged(self) -> bool:
         return self.state is EngageState.ENGAGED
@@ -434,7 +412,7 @@ class Engagement:
     def resume(self, now_s: float) -> None:
         """Engage again after a takeover or a failure (an operator's explicit request)."""
         if self.state in (EngageState.HELD, EngageState.FAILED):
-            self._goto(EngageState.WAITING_READY, now_s, "resume requested")
+            self._goto(EngageState.WAITING_READY, now_s, _E.RESUME_REQUESTED, "resume requested")
             self._step(now_s)
 
     def keepalive(self) -> bool:
@@ -485,10 +463,8 @@ class Engagement:
     def handle(self, msg: MavMessage, now_s: float, *, step: bool = True) -> None:
         """Take in one received message. ``step`` False: the state logic waits for
         :meth:`step` (a caller taking in a datagram's messages steps once, after them)."""
-        v = self.vehicle
-        v.handle(msg, now_s)
-        if msg.get_msgId() == _MSG_COMMAND_ACK and self._ack_for_us(msg):
-            self._on_ack(msg, now_s)
+        self.vehicle.handle(msg, now_s)
+        self.commands.handle(msg, now_s)
         if step:
             self._step(now_s)
 
@@ -514,92 +490,133 @@ class Engagement:
             nxt = self._next_heartbeat_s + period
             self._next_heartbeat_s = nxt if nxt > now_s else now_s + period
         self._step(now_s)
-        self._command_timers(now_s)
+        self.commands.poll(now_s)
 
-    # ------------------------------------------------------------------ state logic
-    def _goto(self, state: EngageState, now_s: float, text: str) -> None:
+    # ------------------------------------------------------------------ output, events
+    def _send(self, msg: MavMessage) -> None:
+        self._out.append(msg)
+
+    def _goto(self, state: EngageState, now_s: float, kind: EngageEventKind, text: str) -> None:
         self.state = state
         self.reason = text
-        self.events.append(EngageEvent(now_s, state, text))
+        self.events.append(EngageEvent(now_s, state, text, kind))
 
-    def _event(self, now_s: float, text: str) -> None:
+    def _event(self, now_s: float, kind: EngageEventKind, text: str) -> None:
         self.reason = text
-        self.events.append(EngageEvent(now_s, self.state, text))
+        self.events.append(EngageEvent(now_s, self.state, text, kind))
 
+    def _command_note(self, note: CommandNote) -> None:
+        self._event(note.t_s, _FROM_COMMAND_NOTE[note.kind], note.text)
+
+    def _stream_note(self, note: StreamNote) -> None:
+        self._event(note.t_s, _FROM_STREAM_NOTE[note.kind], note.text)
+
+    # ------------------------------------------------------------------ state logic
     def _step(self, now_s: float) -> None:
-        v = self.vehicle
         s = self.state
-        link_fresh = v.link_age_s(now_s) <= self.config.link_timeout_s
-        if s is EngageState.DISCOVERING:
-            if v.known and link_fresh:
-                if v.kind is AutopilotKind.UNKNOWN:
-                    self.reason = "autopilot is neither PX4 nor ArduPilot: not engaging"
-                    return
-                self._goto(EngageState.CONFIGURING, now_s, f"{v.kind.value} autopilot found")
-                self._link_ok = True
-                self._request_telemetry(now_s)
+        if s is not EngageState.DISCOVERING and not self._linked(s, now_s):
             return
-        if not link_fresh:
+        # the current state's: a command timer in _linked may have failed the step
+        self._handlers[self.state](now_s)
+
+    def _linked(self, s: EngageState, now_s: float) -> bool:
+        """The rules every state but DISCOVERING keeps before its own (``s``: the state the
+        step began in). False: nothing more this step (link lost, or taken over)."""
+        v = self.vehicle
+        if not v.link_age_s(now_s) <= self.config.link_timeout_s:  # (a NaN age: lost)
             if self._link_ok:
                 self._link_lost(now_s)
-            return
+            return False
         if not self._link_ok:  # the link is back (HELD, FAILED): ask for telemetry again
             self._link_ok = True
-            self._event(now_s, "autopilot link back")
-            self._request_telemetry(now_s)
-        self._telemetry_watchdog(now_s)
+            self._event(now_s, _E.LINK_BACK, "autopilot link back")
+            self.streams.request(v.kind, now_s)
+        self.streams.watchdog(now_s)
         if v.armed:
             self._flags.seen_armed = True
-        cmd = self._cmd
-        if cmd is not None and cmd.confirm is not None and cmd.sends > 0 and cmd.confirm():
-            self._cmd = None  # confirmed (an ACK may have been lost: the HEARTBEAT decides)
-            self._finish(cmd, ok=True, reason="confirmed", now_s=now_s)
-        if (
+        # confirmed (an ACK may have been lost: the HEARTBEAT decides)
+        self.commands.confirm(now_s)
+        return not (
             s in _GUARDED_STATES.get(v.kind, frozenset())
             and self._flags.mode
             and self._taken_over(now_s)
-        ):
-            return
-        if s is EngageState.HELD:
-            if v.in_companion_mode and v.armed and v.airborne:
-                self._flags.mode = True
-                self._goto(EngageState.ENGAGED, now_s, "re-engaged: back in the companion's mode")
-            return
-        if s is EngageState.CONFIGURING:
-            if all(st.acked or st.refused for st in self._streams.values()):
-                self._goto(EngageState.WAITING_READY, now_s, "telemetry configured")
-            else:
+        )
+
+    def _nothing(self, now_s: float) -> None:
+        pass
+
+    def _discovering(self, now_s: float) -> None:
+        v = self.vehicle
+        if v.known and v.link_age_s(now_s) <= self.config.link_timeout_s:
+            if v.kind is AutopilotKind.UNKNOWN:
+                self.reason = "autopilot is neither PX4 nor ArduPilot: not engaging"
                 return
-        if self.state is EngageState.WAITING_READY:
-            reasons = v.not_ready_reasons(now_s)
-            if reasons:
-                self.reason = "not ready: " + ", ".join(reasons)
-                return
-            self._flags = _Flags()
-            self._event(now_s, "vehicle ready")
+            self._goto(
+                EngageState.CONFIGURING,
+                now_s,
+                _E.AUTOPILOT_FOUND,
+                f"{v.kind.value} autopilot found",
+            )
+            self._link_ok = True
+            self.streams.request(v.kind, now_s)
+
+    def _configuring(self, now_s: float) -> None:
+        if self.streams.answered:
+            self._goto(
+                EngageState.WAITING_READY, now_s, _E.TELEMETRY_CONFIGURED, "telemetry configured"
+            )
+            self._waiting_ready(now_s)
+
+    def _waiting_ready(self, now_s: float) -> None:
+        reasons = self.vehicle.not_ready_reasons(now_s)
+        if reasons:
+            self.reason = "not ready: " + ", ".join(reasons)
+            return
+        self._flags = _Flags()
+        self._event(now_s, _E.VEHICLE_READY, "vehicle ready")
+        self._next_step(now_s)
+
+    def _waiting_pilot(self, now_s: float) -> None:
+        v = self.vehicle
+        if v.armed and v.airborne:
+            self._event(now_s, _E.PILOT_FLEW_UP, "the pilot has armed and taken off")
             self._next_step(now_s)
-            return
-        if self.state is EngageState.WAITING_PILOT:
-            if v.armed and v.airborne:
-                self._event(now_s, "the pilot has armed and taken off")
-                self._next_step(now_s)
-            return
-        if self.state in _STEP_STATES:
-            self._run_step(now_s)
+
+    def _held(self, now_s: float) -> None:
+        v = self.vehicle
+        if v.in_companion_mode and v.armed and v.airborne:
+            self._flags.mode = True
+            text = "re-engaged: back in the companion's mode"
+            self._goto(EngageState.ENGAGED, now_s, _E.RE_ENGAGED, text)
+
+    def _taking_off(self, now_s: float) -> None:
+        """TAKEOFF: reached (the command done), or timed out; then as any step."""
+        f = self._flags
+        if not f.took_off:
+            if self._takeoff_reached() and not self.commands.busy:
+                f.took_off = True
+                alt = self.vehicle.relative_altitude_m()
+                self._event(now_s, _E.TAKEOFF_REACHED, f"takeoff reached {alt:.1f} m")
+            elif now_s - f.takeoff_sent_s > self.config.takeoff_timeout_s:
+                self._fail(now_s, f"takeoff did not reach {self.takeoff_altitude_m:.1f} m")
+                return
+        self._run_step(now_s)
+
+    def _run_step(self, now_s: float) -> None:
+        if self._goals[self.state](now_s):
+            self._next_step(now_s)
 
     def _link_lost(self, now_s: float) -> None:
         self._link_ok = False
-        self._cmd = None
-        self._queue.clear()
-        for st in self._streams.values():
-            st.acked = st.refused = st.queued = False
+        self.commands.clear()
+        self.streams.forget()
         lost = f"autopilot link lost (nothing from it for {self.config.link_timeout_s:g} s)"
         if self.state is EngageState.ENGAGED:
-            self._goto(EngageState.HELD, now_s, f"{lost} while engaged")
+            self._goto(EngageState.HELD, now_s, _E.LINK_LOST, f"{lost} while engaged")
         elif self.state in (EngageState.HELD, EngageState.FAILED):
-            self._event(now_s, lost)
+            self._event(now_s, _E.LINK_LOST, lost)
         else:
-            self._goto(EngageState.DISCOVERING, now_s, lost)
+            self._goto(EngageState.DISCOVERING, now_s, _E.LINK_LOST, lost)
 
     def _taken_over(self, now_s: float) -> bool:
         v = self.vehicle
@@ -611,8 +628,8 @@ class Engagement:
             why = "vehicle disarmed"
         if why is None:
             return False
-        self._drop_commands()
-        self._goto(EngageState.HELD, now_s, f"taken over: {why}; holding off")
+        self.commands.drop(_ENGAGEMENT_COMMANDS)
+        self._goto(EngageState.HELD, now_s, _E.TAKEN_OVER, f"taken over: {why}; holding off")
         return True
 
     def _feasible(self) -> str | None:
@@ -626,289 +643,102 @@ class Engagement:
             return "allow_arm is off: waiting for the pilot to arm and take off"
         return None
 
-    def _goal_met(self, step: EngageState, now_s: float) -> bool:
-        v, f = self.vehicle, self._flags
-        if step is EngageState.ARMING:
-            return v.armed or f.armed
-        if step is EngageState.TAKEOFF:  # the pilot's, or ours once it is reached
-            return f.took_off or (v.airborne and math.isnan(f.takeoff_sent_s))
-        if step is EngageState.STREAMING_PRE:
-            sp = self._sp
-            return now_s - sp.last_s <= 0.5 and now_s - sp.first_s >= self.config.pre_stream_s
-        if step is EngageState.REQUESTING_MODE:
-            return f.mode or v.in_companion_mode
-        return True
-
     def _next_step(self, now_s: float) -> None:
         """Enter the first step of the sequence whose goal does not hold (or ENGAGED)."""
         why = self._feasible()
         if why is not None:
             if self.state is not EngageState.WAITING_PILOT:
-                self._goto(EngageState.WAITING_PILOT, now_s, why)
+                self._goto(EngageState.WAITING_PILOT, now_s, _E.WAITING_FOR_PILOT, why)
             return
         for step in SEQUENCES[self.vehicle.kind]:
-            if not self._goal_met(step, now_s):
+            if not self._goals[step](now_s):
                 if step is not self.state:
-                    self._goto(step, now_s, _STEP_TEXT[step])
-                    self._start_step(step, now_s)
+                    self._goto(step, now_s, _E.STEP_STARTED, _STEP_TEXT[step])
+                    start = self._starts.get(step)
+                    if start is not None:
+                        start(now_s)
                 return
         if self.vehicle.in_companion_mode:
             self._flags.mode = True
-        self._goto(EngageState.ENGAGED, now_s, "engaged")
+        self._goto(EngageState.ENGAGED, now_s, _E.ENGAGED, "engaged")
 
-    def _start_step(self, step: EngageState, now_s: float) -> None:
-        v = self.vehicle
-        kind = v.kind
-        if step is EngageState.ARMING:
-            self._push(
-                _Command("arm", CMD_ARM_DISARM, (1.0, 0, 0, 0, 0, 0, 0), on_done=self._arm_done),
-                now_s,
-            )
-        elif step is EngageState.TAKEOFF:
-            alt = self.takeoff_altitude_m
-            if kind is AutopilotKind.PX4:  # param7 is AMSL; NaN: PX4's defaults
-                amsl = v.home.altitude_amsl_m + alt if v.home is not None else math.nan
-                nan = math.nan
-                params = (nan, nan, nan, nan, nan, nan, amsl)
-            else:  # ArduPilot: param7 m above home, param3 0 = navigate horizontally
-                params = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt)
-            self._flags.takeoff_sent_s = now_s
-            self._push(
-                _Command("takeoff", CMD_NAV_TAKEOFF, params, on_done=self._takeoff_done), now_s
-            )
-        elif step is EngageState.REQUESTING_MODE:
-            p1, p2, p3 = MODE_REQUEST[kind]
-            self._push(
-                _Command(
-                    "mode",
-                    CMD_DO_SET_MODE,
-                    (p1, p2, p3, 0.0, 0.0, 0.0, 0.0),
-                    confirm=lambda: self.vehicle.in_companion_mode,
-                    on_done=self._mode_done,
-                ),
-                now_s,
-            )
+    # ------------------------------------------------------------------ step goals
+    def _armed(self, now_s: float) -> bool:  # noqa: ARG002
+        return self.vehicle.armed or self._flags.armed
 
-    def _run_step(self, now_s: float) -> None:
-        step = self.state
-        if step is EngageState.TAKEOFF and not self._flags.took_off:
-            if self._takeoff_reached() and self._cmd is None:
-                self._flags.took_off = True
-                self._event(now_s, f"takeoff reached {self.vehicle.relative_altitude_m():.1f} m")
-            elif now_s - self._flags.takeoff_sent_s > self.config.takeoff_timeout_s:
-                self._fail(now_s, f"takeoff did not reach {self.takeoff_altitude_m:.1f} m")
-                return
-        if self._goal_met(step, now_s):
-            self._next_step(now_s)
+    def _took_off(self, now_s: float) -> bool:  # noqa: ARG002
+        """The pilot's takeoff, or ours once it is reached."""
+        f = self._flags
+        return f.took_off or (self.vehicle.airborne and math.isnan(f.takeoff_sent_s))
+
+    def _pre_streamed(self, now_s: float) -> bool:
+        sp = self._sp
+        return now_s - sp.last_s <= 0.5 and now_s - sp.first_s >= self.config.pre_stream_s
+
+    def _in_mode(self, now_s: float) -> bool:  # noqa: ARG002
+        return self._flags.mode or self.vehicle.in_companion_mode
 
     def _takeoff_reached(self) -> bool:
         alt = self.vehicle.relative_altitude_m()
         return alt is not None and alt >= self.takeoff_altitude_m - self.config.takeoff_tolerance_m
 
+    # ------------------------------------------------------------------ step starts
+    def _start_arming(self, now_s: float) -> None:
+        self.commands.submit(
+            Command(CommandKind.ARM, (1.0, 0, 0, 0, 0, 0, 0), on_done=self._arm_done),
+            now_s,
+            ahead=True,
+        )
+
+    def _start_takeoff(self, now_s: float) -> None:
+        v = self.vehicle
+        alt = self.takeoff_altitude_m
+        if v.kind is AutopilotKind.PX4:  # param7 is AMSL; NaN: PX4's defaults
+            amsl = v.home.altitude_amsl_m + alt if v.home is not None else math.nan
+            nan = math.nan
+            params = (nan, nan, nan, nan, nan, nan, amsl)
+        else:  # ArduPilot: param7 m above home, param3 0 = navigate horizontally
+            params = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, alt)
+        self._flags.takeoff_sent_s = now_s
+        self.commands.submit(
+            Command(CommandKind.TAKEOFF, params, on_done=self._takeoff_done), now_s, ahead=True
+        )
+
+    def _start_mode_request(self, now_s: float) -> None:
+        p1, p2, p3 = MODE_REQUEST[self.vehicle.kind]
+        self.commands.submit(
+            Command(
+                CommandKind.MODE,
+                (p1, p2, p3, 0.0, 0.0, 0.0, 0.0),
+                confirm=lambda: self.vehicle.in_companion_mode,
+                on_done=self._mode_done,
+            ),
+            now_s,
+            ahead=True,
+        )
+
     # ------------------------------------------------------------------ step results
-    def _arm_done(self, ok: bool, reason: str, now_s: float) -> None:
-        if ok:
+    def _arm_done(self, result: CommandResult) -> None:
+        if result.ok:
             self._flags.armed = True
-            self._event(now_s, "armed")
+            self._event(result.t_s, _E.ARMED, "armed")
         else:
-            self._fail(now_s, f"arming failed: {reason}")
+            self._fail(result.t_s, f"arming failed: {result.reason}")
 
-    def _takeoff_done(self, ok: bool, reason: str, now_s: float) -> None:
-        if ok:
-            self._event(now_s, f"takeoff to {self.takeoff_altitude_m:.1f} m accepted")
+    def _takeoff_done(self, result: CommandResult) -> None:
+        if result.ok:
+            text = f"takeoff to {self.takeoff_altitude_m:.1f} m accepted"
+            self._event(result.t_s, _E.TAKEOFF_ACCEPTED, text)
         else:
-            self._fail(now_s, f"takeoff failed: {reason}")
+            self._fail(result.t_s, f"takeoff failed: {result.reason}")
 
-    def _mode_done(self, ok: bool, reason: str, now_s: float) -> None:
-        if ok:
+    def _mode_done(self, result: CommandResult) -> None:
+        if result.ok:
             self._flags.mode = True
-            self._event(now_s, "mode confirmed by HEARTBEAT")
+            self._event(result.t_s, _E.MODE_CONFIRMED, "mode confirmed by HEARTBEAT")
         else:
-            self._fail(now_s, f"mode request failed: {reason}")
+            self._fail(result.t_s, f"mode request failed: {result.reason}")
 
     def _fail(self, now_s: float, why: str) -> None:
-        self._drop_commands()
-        self._goto(EngageState.FAILED, now_s, why)
-
-    # ------------------------------------------------------------------ telemetry
-    def _request_telemetry(self, now_s: float) -> None:
-        skip = TELEMETRY_NOT_FOR.get(self.vehicle.kind, frozenset())
-        for name, rate in self.config.telemetry_rates_hz.items():
-            if name in skip:
-                continue
-            msg_id = int(getattr(_D, "MAVLINK_MSG_ID_" + name))
-            st = self._streams.get(name)
-            if st is None:
-                st = _Stream(name, msg_id, rate)
-                self._streams[name] = st
-            self._queue_stream(st, now_s)
-
-    def _queue_stream(self, st: _Stream, now_s: float, *, not_before_s: float = -math.inf) -> None:
-        if st.queued:
-            return
-        st.queued = True
-        st.requested_s = now_s
-
-        def done(ok: bool, reason: str, t: float) -> None:
-            st.queued = False
-            if ok:
-                st.acked = True
-            elif reason.startswith("no ACK"):
-                self._event(
-                    t, f"{st.name}: {reason}; asking again in {self.config.telemetry_retry_s:g} s"
-                )
-                self._queue_stream(st, t, not_before_s=t + self.config.telemetry_retry_s)
-            else:
-                st.refused = True
-                self._event(t, f"{st.name} refused by the autopilot: {reason}")
-
-        interval_us = 1e6 / st.rate_hz
-        self._queue.append(
-            _Command(
-                f"interval {st.name}",
-                CMD_SET_MESSAGE_INTERVAL,
-                (float(st.msg_id), interval_us, 0.0, 0.0, 0.0, 0.0, 0.0),
-                on_done=done,
-                not_before_s=not_before_s,
-            )
-        )
-        self._command_timers(now_s)
-
-    def _telemetry_watchdog(self, now_s: float) -> None:
-        # it judges silences of seconds: looking at 10 Hz is enough (it ran per message)
-        if 0.0 <= now_s - self._watchdog_s < _WATCHDOG_PERIOD_S:
-            return
-        self._watchdog_s = now_s
-        cfg = self.config
-        for st in self._streams.values():
-            if not st.acked or st.queued:
-                continue
-            age = self.vehicle.message_age_s(st.name, now_s)
-            if math.isinf(age):
-                continue  # never flowed (e.g. ArduPilot's position before its EKF is ready)
-            limit = max(cfg.telemetry_stale_periods / st.rate_hz, cfg.telemetry_stale_min_s)
-            if age > limit and now_s - st.requested_s > cfg.telemetry_retry_s:
-                self._event(now_s, f"{st.name} stopped ({age:.1f} s): asking again")
-                st.acked = False
-                self._queue_stream(st, now_s)
-
-    # ------------------------------------------------------------------ command machinery
-    def _push(self, cmd: _Command, now_s: float) -> None:
-        """Queue an engagement command ahead of telemetry requests."""
-        self._queue.appendleft(cmd)
-        self._command_timers(now_s)
-
-    def _drop_commands(self) -> None:
-        """Forget every engagement command (telemetry requests stay queued)."""
-        if self._cmd is not None and not self._cmd.purpose.startswith("interval"):
-            self._cmd = None
-        self._queue = deque(c for c in self._queue if c.purpose.startswith("interval"))
-
-    def _transmit(self, cmd: _Command, now_s: float) -> None:
-        v = self.vehicle
-        assert v.system_id is not None
-        assert v.component_id is not None
-        self._out.append(
-            build_message(
-                "COMMAND_LONG",
-                target_system=v.system_id,
-                target_component=v.component_id,
-                command=cmd.command,
-                confirmation=min(cmd.sends, 255),
-                param1=cmd.params[0],
-                param2=cmd.params[1],
-                param3=cmd.params[2],
-                param4=cmd.params[3],
-                param5=cmd.params[4],
-                param6=cmd.params[5],
-                param7=cmd.params[6],
-            )
-        )
-        cmd.sends += 1
-        cmd.deadline_s = now_s + self.config.command_timeout_s
-        self.commands_sent += 1
-
-    def _command_timers(self, now_s: float) -> None:
-        cmd = self._cmd
-        if cmd is not None and now_s >= cmd.deadline_s:
-            if cmd.accepted:  # ACCEPTED but never confirmed: start over
-                cmd.accepted = False
-                self._event(now_s, f"{cmd.purpose}: ACCEPTED but not confirmed; re-sending")
-            if cmd.sends > self.config.command_retries:
-                self._cmd = None
-                self._finish(cmd, ok=False, reason=f"no ACK after {cmd.sends} sends", now_s=now_s)
-            else:
-                self._transmit(cmd, now_s)
-            return
-        if cmd is None and self._queue:
-            for i, c in enumerate(self._queue):
-                if now_s >= c.not_before_s:
-                    del self._queue[i]
-                    self._cmd = c
-                    self._transmit(c, now_s)
-                    return
-
-    def _ack_for_us(self, msg: MavMessage) -> bool:
-        v = self.vehicle
-        if (msg.get_srcSystem(), msg.get_srcComponent()) != (v.system_id, v.component_id):
-            return False
-        ts, tc = int(msg.target_system or 0), int(msg.target_component or 0)
-        return ts in (0, self.system_id) and tc in (0, self.component_id)
-
-    def _on_ack(self, msg: MavMessage, now_s: float) -> None:
-        cmd = self._cmd
-        if cmd is None or int(msg.command) != cmd.command or cmd.sends == 0:
-            return
-        result = int(msg.result)
-        cfg = self.config
-        if result == MAV_RESULT_ACCEPTED:
-            if cmd.confirm is None or cmd.confirm():
-                self._cmd = None
-                self._finish(cmd, ok=True, reason="accepted", now_s=now_s)
-            elif not cmd.accepted:
-                cmd.accepted = True
-                cmd.deadline_s = now_s + cfg.mode_confirm_timeout_s
-            return
-        if result == MAV_RESULT_IN_PROGRESS:
-            cmd.deadline_s = now_s + cfg.command_timeout_s
-            return
-        name = _RESULT_NAMES.get(result, str(result))
-        if result == MAV_RESULT_TEMPORARILY_REJECTED and cmd.rejections < cfg.rejected_retries:
-            backoff = min(cfg.rejected_backoff_s * 2.0**cmd.rejections, cfg.rejected_backoff_max_s)
-            cmd.rejections += 1
-            cmd.sends = 0
-            cmd.accepted = False
-            cmd.not_before_s = now_s + backoff
-            cmd.deadline_s = math.inf
-            self._cmd = None
-            self._queue.appendleft(cmd)
-            self._event(now_s, f"{cmd.purpose}: {name}; retry {cmd.rejections} in {backoff:g} s")
-            return
-        self._cmd = None
-        why = (
-            name
-            if result != MAV_RESULT_TEMPORARILY_REJECTED
-            else f"{name} {cmd.rejections + 1} times"
-        )
-        self._finish(cmd, ok=False, reason=why, now_s=now_s)
-
-    def _finish(self, cmd: _Command, *, ok: bool, reason: str, now_s: float) -> None:
-        if cmd.on_done is not None:
-            cmd.on_done(ok, reason, now_s)
-        self._command_timers(now_s)
-
-
-_STEP_STATES: Final = frozenset(
-    {
-        EngageState.ARMING,
-        EngageState.TAKEOFF,
-        EngageState.STREAMING_PRE,
-        EngageState.REQUESTING_MODE,
-    }
-)
-_STEP_TEXT: Final = {
-    EngageState.ARMING: "arming",
-    EngageState.TAKEOFF: "taking off",
-    EngageState.STREAMING_PRE: "streaming setpoints before the mode request",
-    EngageState.REQUESTING_MODE: "requesting the companion's mode",
-}
+        self.commands.drop(_ENGAGEMENT_COMMANDS)
+        self._goto(EngageState.FAILED, now_s, _E.FAILED, why)
