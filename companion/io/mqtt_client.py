@@ -5,6 +5,12 @@ aiomqtt's connect runs in an executor thread and cannot be abandoned half-way, a
 aiomqtt 2.5 leaves the socket of an attempt that timed out waiting for CONNACK open and
 registered with the event loop. These three functions keep a reconnecting client from
 leaking connections whatever fails or is cancelled.
+
+Two things here need aiomqtt's paho-mqtt client, which aiomqtt 2.5 keeps private (its
+``_client``; no accessor, no socket hook, and it owns every paho callback): the socket, to
+re-arm TCP_QUICKACK (:func:`quick_ack`), and paho's ``disconnect()``, to close the socket
+of a failed attempt (:func:`abandon_client`). Both go through :func:`_paho_client`, the
+one place that reaches it.
 """
 
 from __future__ import annotations
@@ -44,8 +50,9 @@ def quick_ack(client: aiomqtt.Client) -> Callable[[], None]:
     there (another OS, a WebSocket transport).
     """
     option = getattr(socket, "TCP_QUICKACK", None)
-    paho = getattr(client, "_client", None)  # aiomqtt's paho client (no public accessor)
-    sock = paho.socket() if paho is not None else None
+    paho = _paho_client(client)
+    get_socket = getattr(paho, "socket", None)
+    sock = get_socket() if callable(get_socket) else None
     if option is None or not isinstance(sock, socket.socket):
         return lambda: None
 
@@ -88,12 +95,23 @@ def abandon_client(client: aiomqtt.Client) -> None:
     """Close the socket of a connection attempt that failed.
 
     paho's ``disconnect()`` queues a DISCONNECT and closes the socket once it is written,
-    through aiomqtt's own socket callbacks; with no socket it does nothing. The paho client
-    is aiomqtt's private ``_client``: reached with ``getattr`` so that a change in aiomqtt
-    costs a leak, never a crash.
+    through aiomqtt's own socket callbacks; with no socket it does nothing. (aiomqtt's
+    public ``__aexit__`` would call it too, but it logs a warning for every refused attempt,
+    which has no socket, and waits for the disconnection.)
     """
-    paho = getattr(client, "_client", None)
-    disconnect = getattr(paho, "disconnect", None)
+    disconnect = getattr(_paho_client(client), "disconnect", None)
     if callable(disconnect):
         with contextlib.suppress(Exception):
             disconnect()
+
+
+def _paho_client(client: aiomqtt.Client) -> object:
+    """aiomqtt's paho-mqtt client, or None: the one reach into aiomqtt's privates.
+
+    aiomqtt 2.5.1 offers no public way to the connection's socket or to paho's
+    ``disconnect()``: ``socket_options`` are fixed tuples applied once after connecting,
+    and the paho callbacks that see the socket (``on_socket_open`` ...) are aiomqtt's own,
+    set in its constructor. So this reads the private ``_client``, with ``getattr``, so
+    that a change in aiomqtt costs TCP_QUICKACK or a leaked socket, never a crash.
+    """
+    return getattr(client, "_client", None)
