@@ -26,17 +26,25 @@ planner again.
 
 from __future__ import annotations
 
+import copy
 import enum
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from companion.planner.planner import Planner
+from companion.planner.planner import Planner, PlannerSnapshot
 from companion.planner.types import ObstacleSet, Setpoint, SetpointMode, VehicleState
 from companion.settings import FailsafeConfig
 
-__all__ = ["ControlLoop", "ControlStats", "Decision", "Reason"]
+__all__ = [
+    "PLANNED_REASONS",
+    "ControlLoop",
+    "ControlSnapshot",
+    "ControlStats",
+    "Decision",
+    "Reason",
+]
 
 
 class Reason(enum.Enum):
@@ -46,6 +54,10 @@ class Reason(enum.Enum):
     PLANNER_ERROR = "planner_error"
     FEED_LOST_CAPPED = "feed_lost_capped"
     REPEAT = "repeat"  # watchdog: no new position since the last plan
+
+
+#: the reasons of a decision that planned (the planner stepped; a capped plan included)
+PLANNED_REASONS = frozenset({Reason.PLANNED, Reason.FEED_LOST_CAPPED})
 
 
 @dataclass(slots=True)
@@ -63,6 +75,16 @@ class ControlStats:
     capped: int = 0
     by_reason: dict[str, int] = field(default_factory=dict)
     last_error: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class ControlSnapshot:
+    """What :meth:`ControlLoop.snapshot` keeps: opaque to callers."""
+
+    planner: PlannerSnapshot
+    last: Decision | None
+    last_planned_ms: int | None
+    stats: ControlStats
 
 
 class ControlLoop:
@@ -119,6 +141,19 @@ class ControlLoop:
         self._last = d
         self._count(reason)
         return d
+
+    def snapshot(self) -> ControlSnapshot:
+        """The loop's and its planner's memory between decisions (a copy, all of it):
+        :meth:`restore` decides again from it as if the decisions since had not been."""
+        return ControlSnapshot(
+            self.planner.snapshot(), self._last, self._last_planned_ms, copy.deepcopy(self.stats)
+        )
+
+    def restore(self, snapshot: ControlSnapshot) -> None:
+        self.planner.restore(snapshot.planner)
+        self._last = snapshot.last
+        self._last_planned_ms = snapshot.last_planned_ms
+        self.stats = copy.deepcopy(snapshot.stats)
 
     def _brake(self, t_s: float, reason: Reason, stamp: int) -> Decision:
         self.stats.brakes += 1

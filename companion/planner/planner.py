@@ -47,6 +47,7 @@ The setpoint goes to the autopilot as velocity plus acceleration feed-forward
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -82,6 +83,7 @@ __all__ = [
     "Planner",
     "PlannerConfig",
     "PlannerDiagnostics",
+    "PlannerSnapshot",
     "ReferenceConfig",
     "RepulsionConfig",
 ]
@@ -205,6 +207,14 @@ class _State:
     escape: _Escape = field(default_factory=_Escape)
 
 
+@dataclass(frozen=True, slots=True)
+class PlannerSnapshot:
+    """What :meth:`Planner.snapshot` keeps: opaque to callers."""
+
+    state: _State
+    diagnostics: PlannerDiagnostics
+
+
 class Planner:
     """FPID-APFM (``kind="fpid"``) or the classic APF (``kind="classic"``).
 
@@ -264,6 +274,16 @@ class Planner:
         if keep_path_time:
             self._s.tau = tau
         self.diagnostics = PlannerDiagnostics()
+
+    def snapshot(self) -> PlannerSnapshot:
+        """The planner's whole memory between steps (a copy): :meth:`restore` returns to it,
+        so a caller can try a step and take it back (the replay does)."""
+        return PlannerSnapshot(copy.deepcopy(self._s), copy.copy(self.diagnostics))
+
+    def restore(self, snapshot: PlannerSnapshot) -> None:
+        """Back to the memory :meth:`snapshot` took (which stays usable again)."""
+        self._s = copy.deepcopy(snapshot.state)
+        self.diagnostics = copy.copy(snapshot.diagnostics)
 
     def brake(self, t_s: float) -> Setpoint:
         """Brake to zero velocity and hold: the answer to stale or bad inputs."""

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import json
 import math
+import subprocess
+import sys
 import tomllib
 import warnings
 from pathlib import Path
@@ -15,8 +18,7 @@ from hypothesis import strategies as st
 
 from companion.config import config_dir
 from companion.errors import ConfigError
-from companion.planner import fuzzy
-from companion.planner.fuzzy import (
+from companion.fuzzy import (
     OUTPUT_NAMES,
     CompiledFis,
     FuzzyConfig,
@@ -28,6 +30,7 @@ from companion.planner.fuzzy import (
     cache_key,
     clear_compile_memo,
     compile_fis,
+    compiler,
     default_cache_dir,
     load_fuzzy_config,
 )
@@ -72,7 +75,8 @@ def widths(fis: CompiledFis) -> np.ndarray:
 def error_fraction(fis: CompiledFis, oracle: SkfuzzyOracle, e: Any, de: Any) -> np.ndarray:
     ref = oracle.evaluate_many(e, de)
     got = fis.evaluate_many(e, de)
-    return np.max(np.abs(got - ref), axis=0) / widths(fis)
+    fraction: np.ndarray = np.max(np.abs(got - ref), axis=0) / widths(fis)
+    return fraction
 
 
 # -- compiled form against the skfuzzy oracle --------------------------------------------
@@ -100,7 +104,9 @@ def test_compiled_matches_skfuzzy_on_corners_and_edges(config, fis, oracle):
     assert np.all(err <= TOL), err
 
 
-def test_compiler_is_exact_at_grid_nodes(config, fis, oracle):
+def test_compiler_is_exact_at_grid_nodes(
+    config: FuzzyConfig, fis: CompiledFis, oracle: SkfuzzyOracle
+) -> None:
     """At the nodes the tables are skfuzzy's centroids to rounding, not approximately."""
     rng = np.random.default_rng(3)
     ge = np.linspace(*config.inputs.e.universe, config.grid.e_nodes)
@@ -404,13 +410,13 @@ def no_memo():
 
 def counting_compiler(monkeypatch) -> list[int]:
     calls: list[int] = []
-    real = fuzzy._compile_tables
+    real = compiler.compile_tables
 
     def wrapped(cfg):
         calls.append(1)
         return real(cfg)
 
-    monkeypatch.setattr(fuzzy, "_compile_tables", wrapped)
+    monkeypatch.setattr(compiler, "compile_tables", wrapped)
     return calls
 
 
@@ -418,7 +424,7 @@ def forbid_compiler(monkeypatch) -> None:
     def boom(cfg):
         raise AssertionError("compiled although a cache should have been used")
 
-    monkeypatch.setattr(fuzzy, "_compile_tables", boom)
+    monkeypatch.setattr(compiler, "compile_tables", boom)
 
 
 def test_second_compile_loads_from_disk(config, tmp_path, monkeypatch, no_memo):
@@ -522,7 +528,7 @@ def test_changed_definition_changes_the_cache_key(config):
 
 def test_compiler_version_is_part_of_the_key(config, monkeypatch):
     base = cache_key(config)
-    monkeypatch.setattr(fuzzy, "COMPILER_VERSION", fuzzy.COMPILER_VERSION + "-next")
+    monkeypatch.setattr(compiler, "COMPILER_VERSION", compiler.COMPILER_VERSION + "-next")
     assert cache_key(config) != base
 
 
@@ -685,3 +691,27 @@ def test_benchmark_reports_its_numbers(config):
 
 def test_path_argument_accepts_str():
     assert load_fuzzy_config(str(DEFAULT_TOML)) == load_fuzzy_config(Path(DEFAULT_TOML))
+
+
+# -- what the aircraft loads ----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "module", ["companion.fuzzy", "companion.fuzzy.runtime", "companion.planner.planner"]
+)
+def test_runtime_and_planner_load_no_skfuzzy(module):
+    """scikit-fuzzy (and the scipy and networkx it brings) is the bench extra: only an
+    oracle, built at run time, imports it."""
+    code = (
+        f"import sys, json, {module}\n"
+        "print(json.dumps(sorted(m for m in sys.modules "
+        "if m.split('.')[0] in ('skfuzzy', 'scipy', 'networkx'))))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=Path(__file__).resolve().parents[2],
+    )
+    assert json.loads(out.stdout.splitlines()[-1]) == []

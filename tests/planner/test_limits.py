@@ -152,7 +152,11 @@ vel = st.tuples(st.floats(-6, 6), st.floats(-6, 6), st.floats(-2.5, 1.5))
 
 
 @given(inside, vel, st.lists(vel, min_size=1, max_size=30))
-def test_a_vehicle_following_the_setpoints_never_leaves_the_fence(p0, v0, wishes):
+def test_a_vehicle_following_the_setpoints_never_leaves_the_fence(
+    p0: tuple[float, float, float],
+    v0: tuple[float, float, float],
+    wishes: list[tuple[float, float, float]],
+) -> None:
     """Kinematic vehicle that tracks each clipped velocity within the acceleration limits.
 
     The fence plans its braking with half the lateral limit; the vehicle has the whole

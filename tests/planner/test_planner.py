@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from companion.planner.fuzzy import compile_fis, load_fuzzy_config
+from companion.fuzzy import compile_fis, load_fuzzy_config
 from companion.planner.limits import (
     Fence,
     GeofenceConfig,
