@@ -4,7 +4,7 @@ Why: the obstacle record (:mod:`companion.obstacles.record`) keeps float32 snaps
 5 Hz, good for plots, not enough to re-plan bit for bit. An MQTT payload is not a MAVLink
 message, so without this record a tlog would not hold everything the daemon knew. With it,
 ``companion replay`` applies the same bytes through the same
-:meth:`~companion.io.mqtt.MqttObstacleSubscriber.handle_payload` and
+:class:`~companion.obstacles.feed.FeedApplier` (the subscriber's) and
 :class:`~companion.obstacles.store.ObstacleStore` at the same point, and reproduces the
 flight's setpoints exactly.
 
@@ -58,6 +58,7 @@ from typing import Any, Final
 
 from companion.link.codec import build_message
 from companion.obstacles.schema import MAX_PAYLOAD_BYTES
+from companion.records import FEED_DATA, FEED_MARK, MSG_TUNNEL
 
 __all__ = [
     "DATA_BYTES_PER_FRAME",
@@ -72,12 +73,9 @@ __all__ = [
 ]
 
 #: MAV_TUNNEL_PAYLOAD_TYPE values (local range, > 32767) of the two frame kinds
-FEED_MARK: Final = 32801
-FEED_DATA: Final = 32802
 VERSION: Final = 1
 FLAG_DATA: Final = 1
 FLAG_TOO_LARGE: Final = 2
-MSG_TUNNEL: Final = 385
 
 _TUNNEL_PAYLOAD: Final = 128
 _MARK: Final = struct.Struct("<BBIdQI")

@@ -24,7 +24,7 @@ back into snapshots.
 from __future__ import annotations
 
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Final
 
@@ -33,6 +33,12 @@ import numpy as np
 from companion.link.codec import MavMessage, build_message, dialect
 from companion.link.framing import FrameEncoder
 from companion.planner.types import ObstacleSet
+from companion.records import (
+    MISSION_PREFIX,
+    OBSTACLE_COUNT_NAME,
+    OBSTACLE_STATUS_PREFIX,
+    RECORDER_COMPONENT_ID,
+)
 
 _DEBUG_VECT: Final[Any] = dialect.MAVLink_debug_vect_message
 #: its payload, packed directly (time_usec, x, y, z, name: MAVLink's wire order)
@@ -49,12 +55,9 @@ __all__ = [
     "RecordedSnapshot",
 ]
 
-#: MAV_COMP_ID_LOG: the component the record-only frames come from
-RECORDER_COMPONENT_ID: Final = 155
-#: the tlog's first record names the scenario flown: STATUSTEXT "FPID mission: <name>"
-MISSION_PREFIX: Final = "FPID mission: "
-COUNT_NAME: Final = "FPID_OBN"
-STATUS_PREFIX: Final = "FPID obstacle "
+# the record's names are the tlog vocabulary's (companion.records)
+COUNT_NAME: Final = OBSTACLE_COUNT_NAME
+STATUS_PREFIX: Final = OBSTACLE_STATUS_PREFIX
 _MAV_SEVERITY_DEBUG: Final = 7
 _STATUS_MAX: Final = 50
 _MAX_INDEX: Final = 9_999_999  # "OBP" + 7 digits fills the 10-character name
@@ -199,30 +202,43 @@ class ObstacleRecordReader:
         self.snapshots: list[RecordedSnapshot] = []
         self.incomplete = 0
         self._pending: _Pending | None = None
+        # the message types of the record, by the handler that reads them
+        self._handlers: dict[str, Callable[[Any], RecordedSnapshot | None]] = {
+            "NAMED_VALUE_INT": self._on_count,
+            "STATUSTEXT": self._on_status,
+            "DEBUG_VECT": self._on_vector,
+        }
 
     def feed(self, msg: Any) -> RecordedSnapshot | None:
         """Take one message; return a snapshot when this message completed one."""
-        t = msg.get_type()
-        if t == "NAMED_VALUE_INT":
-            if _text(msg.name) != COUNT_NAME:
-                return None
-            self._drop_pending()
-            self._pending = _Pending(int(msg.time_boot_ms), int(msg.value))
-            return self._complete()
-        if t == "STATUSTEXT":
-            text = _text(msg.text)
-            if text.startswith(STATUS_PREFIX):
-                num, sep, oid = text[len(STATUS_PREFIX) :].partition(": ")
-                if sep and num.isdigit():
-                    self.names[int(num)] = oid
+        handler = self._handlers.get(msg.get_type())
+        return None if handler is None else handler(msg)
+
+    def _on_count(self, msg: Any) -> RecordedSnapshot | None:
+        """NAMED_VALUE_INT: ``FPID_OBN`` opens a snapshot (dropping an unfinished one)."""
+        if _text(msg.name) != COUNT_NAME:
             return None
-        if t != "DEBUG_VECT" or self._pending is None:
+        self._drop_pending()
+        self._pending = _Pending(int(msg.time_boot_ms), int(msg.value))
+        return self._complete()
+
+    def _on_status(self, msg: Any) -> None:
+        """STATUSTEXT: an obstacle index's announcement gives its id."""
+        text = _text(msg.text)
+        if text.startswith(STATUS_PREFIX):
+            num, sep, oid = text[len(STATUS_PREFIX) :].partition(": ")
+            if sep and num.isdigit():
+                self.names[int(num)] = oid
+
+    def _on_vector(self, msg: Any) -> RecordedSnapshot | None:
+        """DEBUG_VECT: one row (OBP, OBV or OBS) of the open snapshot's obstacle."""
+        p = self._pending
+        if p is None:
             return None
         name = _text(msg.name)
         prefix, idx = name[:3], name[3:]
         if prefix not in ("OBP", "OBV", "OBS") or not idx.isdigit():
             return None
-        p = self._pending
         if int(msg.time_usec) != p.time_boot_ms * 1000:
             self._drop_pending()
             return None

@@ -3,19 +3,21 @@
 Theory of operation
 -------------------
 :func:`run_open_loop` walks each :class:`~companion.replay.timeline.Session` of a timeline
-in record order, with the daemon's own pieces, fresh for every session: a
-:class:`~companion.link.vehicle.VehicleTracker` for the vehicle state, an
-:class:`~companion.obstacles.store.ObstacleStore` holding the configuration's static
-obstacles plus what the log's obstacle messages (OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE,
-ADSB_VEHICLE) say, parsed by :class:`~companion.obstacles.mavlink.MavlinkObstacleParser`
-exactly as :class:`~companion.service.CompanionService` does, and the MQTT payloads the
-daemon recorded (:mod:`companion.obstacles.feed_record`), applied through the daemon's own
-:meth:`~companion.io.mqtt.MqttObstacleSubscriber.handle_payload`, and the planner inside a
-:class:`~companion.control.ControlLoop` (the daemon's failsafes: stale position, planning
-error, obstacle feed lost). The clock of all of them is the record timestamp in seconds
-(never going back within a session). The replayed companion is taken to have been running
-before the log began, as the daemon is when it waits for its vehicle: one no-position
-decision (brake and hold) precedes the first position.
+in record order through the daemon's own core, a fresh
+:class:`~companion.core.CompanionCore` for every session (built from the same configuration
+and mission as the daemon's): its vehicle tracker for the vehicle state; its obstacle store,
+holding the mission's static obstacles plus what the log's obstacle messages
+(OBSTACLE_DISTANCE_3D, OBSTACLE_DISTANCE, ADSB_VEHICLE) say, taken in by the core's
+:meth:`~companion.core.CompanionCore.take_obstacle` as the daemon takes them; the MQTT
+payloads the daemon recorded (:mod:`companion.obstacles.feed_record`), applied through the
+daemon's own :class:`~companion.obstacles.feed.FeedApplier` (its MQTT subscriber's); and its
+decision, :meth:`~companion.core.CompanionCore.decide` (the planner inside the failsafe
+:class:`~companion.control.ControlLoop`: stale position, planning error, obstacle feed
+lost). The replay chooses *when* to decide (below); *what* is decided is the daemon's rule.
+The clock of all of them is the record timestamp in seconds (never going back within a
+session). The replayed companion is taken to have been running before the log began, as
+the daemon is when it waits for its vehicle: one no-position decision (brake and hold)
+precedes the first position.
 
 When the planner decides (the *plan points*):
 
@@ -77,7 +79,6 @@ for bit, type mask, stamp). The recorded gains (k_a, k_b, zeta) are compared lik
 
 from __future__ import annotations
 
-import copy
 import math
 import struct
 from dataclasses import dataclass, field
@@ -85,18 +86,19 @@ from typing import Any, Final
 
 import numpy as np
 
-from companion.control import ControlLoop, Decision
-from companion.geo import global_to_ned, ned_to_global
-from companion.io.mqtt import MqttObstacleSubscriber, MqttSubscriberConfig
+from companion.control import PLANNED_REASONS, ControlSnapshot, Reason
+from companion.core import CompanionCore
+from companion.geo import global_to_ned
 from companion.link.codec import MavMessage
 from companion.link.engage import setpoint_message
-from companion.link.vehicle import Part, VehicleTracker
+from companion.link.vehicle import Part
+from companion.mission.models import Mission
+from companion.obstacles.feed import FeedApplier
 from companion.obstacles.feed_record import FeedProblem
-from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
 from companion.obstacles.record import RECORDER_COMPONENT_ID
-from companion.obstacles.store import ObstacleStore
 from companion.planner.planner import Planner
 from companion.planner.types import FloatArray, ObstacleSet, VehicleState
+from companion.records import FEED_SOURCE_MQTT
 from companion.replay.timeline import (
     DIAGNOSTIC_NAMES,
     MSG_GLOBAL_POSITION_INT,
@@ -111,8 +113,7 @@ from companion.replay.timeline import (
     Source,
     Timeline,
 )
-from companion.scenario.models import ObstacleConfig, Scenario
-from companion.settings import CompanionConfig, FailsafeConfig, ObstaclesConfig
+from companion.settings import CompanionConfig, FailsafeConfig
 
 __all__ = [
     "DiffStats",
@@ -123,11 +124,6 @@ __all__ = [
     "run_open_loop",
 ]
 
-#: The obstacle feeds whose loss the daemon watches (its FEED_SOURCE_* names).
-_FEED_MQTT: Final = "mqtt"
-_FEED_MAVLINK: Final = "mavlink"
-#: the replayed subscriber warns once per session at most (the summary has its counters)
-_MQTT_LOG_INTERVAL_S: Final = 1.0e12
 _VELOCITY_IGNORE_BITS: Final = 0b111000  # type_mask bits 3..5: vx, vy, vz ignored
 _F32: Final = struct.Struct("<f")
 _SP_FLOAT_FIELDS: Final = ("vx", "vy", "vz", "afx", "afy", "afz", "yaw", "yaw_rate")
@@ -142,7 +138,6 @@ DATAGRAM_BYTES: Final = 1400
 DATAGRAM_GAP_US: Final = 150
 
 Gains = tuple[float, float, float, float, float, float]
-_Saved = tuple[Any, Any, Any, Any, Any]
 
 
 def _f32(x: float) -> float:
@@ -167,28 +162,27 @@ def same_setpoint(recorded: MavMessage, ours: MavMessage) -> bool:
 
 @dataclass(frozen=True, slots=True)
 class ReplaySetup:
-    """What the replayed companion is: its planner, failsafes and obstacle rules."""
+    """What the replayed companion is: the daemon's configuration, its mission and planner
+    (each session drives a fresh :class:`~companion.core.CompanionCore` built from them)."""
 
+    config: CompanionConfig
+    mission: Mission
     planner: Planner
-    failsafe: FailsafeConfig
-    obstacles: ObstaclesConfig
-    static_obstacles: tuple[ObstacleConfig, ...]
-    movers_expected: bool
-    companion_ids: Source
 
     @classmethod
     def from_config(
-        cls, config: CompanionConfig, scenario: Scenario, planner: Planner
+        cls, config: CompanionConfig, mission: Mission, planner: Planner
     ) -> ReplaySetup:
         """As :class:`~companion.service.CompanionService` sets itself up from ``config``."""
-        return cls(
-            planner=planner,
-            failsafe=config.failsafe,
-            obstacles=config.obstacles,
-            static_obstacles=tuple(o for o in scenario.obstacles if o.motion is None),
-            movers_expected=any(o.motion is not None for o in scenario.obstacles),
-            companion_ids=(config.link.system_id, config.link.component_id),
-        )
+        return cls(config=config, mission=mission, planner=planner)
+
+    @property
+    def failsafe(self) -> FailsafeConfig:
+        return self.config.failsafe
+
+    @property
+    def companion_ids(self) -> Source:
+        return (self.config.link.system_id, self.config.link.component_id)
 
 
 @dataclass(slots=True)
@@ -295,7 +289,7 @@ class ReplayResult:
     obstacle_ids: set[str] = field(default_factory=set)
     planner_errors: list[str] = field(default_factory=list)
     late_intake_decisions: int = 0  # recorded decisions that had taken in more (see notes)
-    mqtt_feeds: int = 0  # recorded MQTT payloads applied (handle_payload)
+    mqtt_feeds: int = 0  # recorded MQTT payloads applied (FeedApplier.apply)
     mqtt_valid: int = 0  # of which the subscriber took
     mqtt_bad: dict[str, int] = field(default_factory=dict)  # refused, by PayloadProblem
     mqtt_obstacles: int = 0  # obstacles the store took from them
@@ -315,26 +309,18 @@ class _SessionRun:
         self.out = out
         planner = setup.planner
         planner.reset()
-        self.control = ControlLoop(planner, setup.failsafe)
-        cid = setup.companion_ids
-        self.tracker = VehicleTracker(companion_system_id=cid[0], companion_component_id=cid[1])
-        ob = setup.obstacles
-        self.store = ObstacleStore(default_ttl_s=ob.default_ttl_s, max_obstacles=ob.max_obstacles)
-        self.store.set_static(setup.static_obstacles)
-        self.store.expect_moving(setup.movers_expected)
-        self.parser = MavlinkObstacleParser(
-            config=MavlinkObstacleConfig(
-                point_radius_m=ob.mavlink_point_radius_m,
-                adsb_radius_by_emitter_m={"uav": ob.adsb_radius_m},
-            )
-        )
+        # the daemon's own core: its store (the mission's static obstacles, movers
+        # expected), its obstacle parser, its failsafe control loop; its vehicle tracker
+        # is fed here directly (the replay decides where the daemon decided, not the
+        # engagement machine)
+        core = CompanionCore(setup.config, setup.mission, planner=planner)
+        self.core = core
+        self.control = core.control
+        self.tracker = core.vehicle
+        self.store = core.store
         self.recorded = bool(session.controllers)
-        self.mqtt = MqttObstacleSubscriber(
-            config=MqttSubscriberConfig(
-                default_ttl_s=ob.default_ttl_s,
-                source=_FEED_MQTT,
-                log_interval_s=_MQTT_LOG_INTERVAL_S,
-            )
+        self.mqtt = FeedApplier(
+            source=FEED_SOURCE_MQTT, default_ttl_s=setup.config.obstacles.default_ttl_s
         )
         # the recorder's frames (tlog only) of the recorded companions' systems
         self.record_only = frozenset(a << 8 | RECORDER_COMPONENT_ID for a, _ in session.controllers)
@@ -374,7 +360,6 @@ class _SessionRun:
     def run(self) -> SessionSummary:
         controllers = self.session.controllers
         diag_recorders = {(a, RECORDER_COMPONENT_ID) for a, _ in controllers}
-        tracker = self.tracker
         for ev in self.session.events:
             t = ev.t_us / 1e6
             if t < self.now:
@@ -390,32 +375,39 @@ class _SessionRun:
                 continue
             if self.pending is not None:
                 self._flush_pending()
-            if mid == MSG_SET_POSITION_TARGET_LOCAL_NED:
-                self._foreign_setpoint(ev, msg)
-                continue
-            if mid == MSG_NAMED_VALUE_FLOAT:
-                continue
-            if mid == MSG_TUNNEL:
-                self._mqtt_feed(ev, t)
-                continue
-            if self.recorded:
-                self.backlog.append(ev)
-                continue
-            self._watchdog(ev, t)
-            before = tracker.local
-            tracker.handle(msg, t)
-            if mid in OBSTACLE_MESSAGE_IDS:
-                self._obstacle_message(msg, t)
-            elif mid == MSG_LOCAL_POSITION_NED:
-                if tracker.local is not before and not self.use_global:
-                    self._position_decision(ev, t, tracker.to_vehicle_state(t))
-            elif mid == MSG_GLOBAL_POSITION_INT and self.use_global:
-                self._global_position(ev, msg, src, t)
+            self._received(ev, mid, src, t)
         if self.pending is not None:
             self._flush_pending()
         self._catch_up(None)
         self._mqtt_stats()
         return self.summary
+
+    def _received(self, ev: Event, mid: int, src: Source, t: float) -> None:
+        """A record from anyone but the replayed companion: another controller's setpoint
+        (compared), a recorded MQTT feed (applied), or the vehicle's and its sensors'
+        messages: kept for the recorded decisions, or taken in and decided on."""
+        if mid == MSG_SET_POSITION_TARGET_LOCAL_NED:
+            self._foreign_setpoint(ev, ev.msg)
+            return
+        if mid == MSG_NAMED_VALUE_FLOAT:
+            return
+        if mid == MSG_TUNNEL:
+            self._mqtt_feed(ev, t)
+            return
+        if self.recorded:
+            self.backlog.append(ev)
+            return
+        self._watchdog(ev, t)
+        tracker = self.tracker
+        before = tracker.local
+        tracker.handle(ev.msg, t)
+        if mid in OBSTACLE_MESSAGE_IDS:
+            self._obstacle_message(ev.msg, t)
+        elif mid == MSG_LOCAL_POSITION_NED:
+            if tracker.local is not before and not self.use_global:
+                self._position_decision(ev, t, tracker.to_vehicle_state(t))
+        elif mid == MSG_GLOBAL_POSITION_INT and self.use_global:
+            self._global_position(ev, ev.msg, src, t)
 
     def _mqtt_feed(self, ev: Event, t: float) -> None:
         """A recorded MQTT payload: applied as the daemon applied it, at this record.
@@ -443,7 +435,7 @@ class _SessionRun:
             t = max(t, self.handled_s)
             self.handled_s = t
         self.out.mqtt_feeds += 1
-        self.mqtt.handle_payload(self.store, raw, t)
+        self.mqtt.apply(self.store, raw, t)
 
     def _mqtt_stats(self) -> None:
         st, out = self.mqtt.stats, self.out
@@ -555,15 +547,8 @@ class _SessionRun:
     def _decide(
         self, anchor: int, t_us: int, t: float, state: VehicleState | None, age_s: float
     ) -> ReplayDecision:
-        store = self.store
-        store.expire(t)
-        obstacles = store.snapshot(t)
-        stale = self.setup.failsafe.obstacle_feed_stale_s
-        feed_lost = store.moving_expected and all(
-            store.feed_lost(src, t, stale) for src in (_FEED_MQTT, _FEED_MAVLINK)
-        )
         errors_before = self.control.stats.planner_errors
-        d: Decision = self.control.decide(state, age_s, obstacles, feed_lost=feed_lost)
+        d, _ = self.core.decide(state, age_s, t)
         if self.control.stats.planner_errors != errors_before:
             self.out.planner_errors.append(str(self.control.stats.last_error))
         stamp = d.time_boot_ms
@@ -572,19 +557,14 @@ class _SessionRun:
         tr = self.tracker
         target = (tr.system_id or 0, tr.component_id or 0)
         msg = setpoint_message(d.setpoint, stamp, target[0], target[1])
-        gains: Gains | None = None
-        if state is not None:
-            g = self.setup.planner.diagnostics
-            vals = [float(v) for v in (g.k_a, g.k_b, g.zeta, g.e_norm, g.de_norm, g.e_m)]
-            a, b, c, e, de, em = (v if math.isfinite(v) else 0.0 for v in vals)
-            gains = (a, b, c, e, de, em)
+        gains = self.core.gains() if state is not None else None
         reason = d.reason.value
         dec = ReplayDecision(self.session.number, anchor, t_us, reason, stamp, msg, gains)
         out = self.out
         out.decisions.append(dec)
         out.by_reason[reason] = out.by_reason.get(reason, 0) + 1
         self.summary.decisions += 1
-        if reason in ("planned", "feed_lost_capped"):
+        if d.reason in PLANNED_REASONS:
             out.planned_steps += 1
             self.summary.planned_steps += 1
         self.current = dec
@@ -679,7 +659,7 @@ class _SessionRun:
         )
 
     def _late_intake(
-        self, saved: _Saved, pending: Event, anchor: Event, t: float, dec: ReplayDecision
+        self, saved: ControlSnapshot, pending: Event, anchor: Event, t: float, dec: ReplayDecision
     ) -> ReplayDecision:
         """The daemon may have taken in more than the position's datagram before deciding.
 
@@ -700,24 +680,12 @@ class _SessionRun:
             self.out.late_intake_decisions += 1
         return dec
 
-    def _save(self) -> _Saved:
-        pl, c = self.setup.planner, self.control
-        # the planner's and the loop's memory between decisions (all of it, small)
-        return (
-            copy.deepcopy(pl._s),  # noqa: SLF001 - a snapshot to decide again from
-            copy.copy(pl.diagnostics),
-            c._last,  # noqa: SLF001
-            c._last_planned_ms,  # noqa: SLF001
-            copy.deepcopy(c.stats),
-        )
+    def _save(self) -> ControlSnapshot:
+        """The planner's and the loop's memory between decisions, to decide again from."""
+        return self.control.snapshot()
 
-    def _restore(self, saved: _Saved) -> None:
-        pl, c = self.setup.planner, self.control
-        pl._s = copy.deepcopy(saved[0])  # noqa: SLF001
-        pl.diagnostics = copy.copy(saved[1])
-        c._last = saved[2]  # noqa: SLF001
-        c._last_planned_ms = saved[3]  # noqa: SLF001
-        c.stats = copy.deepcopy(saved[4])
+    def _restore(self, saved: ControlSnapshot) -> None:
+        self.control.restore(saved)
 
     def _undo(self, dec: ReplayDecision) -> None:
         out = self.out
@@ -726,7 +694,7 @@ class _SessionRun:
         out.decisions.pop()
         out.by_reason[dec.reason] -= 1
         self.summary.decisions -= 1
-        if dec.reason in ("planned", "feed_lost_capped"):
+        if Reason(dec.reason) in PLANNED_REASONS:
             out.planned_steps -= 1
             self.summary.planned_steps -= 1
 
@@ -768,32 +736,18 @@ class _SessionRun:
 
     # ------------------------------------------------------------------ obstacles
     def _obstacle_message(self, msg: MavMessage, t: float) -> None:
-        """As CompanionService._obstacle_message: into the store with the vehicle's pose."""
+        """Into the store through the daemon's core; where the log has no local position
+        or home, the GLOBAL_POSITION_INT state and origin place the obstacles."""
         self.out.obstacle_messages += 1
-        v = self.tracker
-        pose = None
         position = None
-        if v.local is not None:
-            position = v.local.position_ned_m
-        elif self.global_state is not None:
+        if self.global_state is not None:
             p = self.global_state.position_ned_m
             position = (float(p[0]), float(p[1]), float(p[2]))
-        if position is not None:
-            r, p_, y = v.attitude_rad or (0.0, 0.0, 0.0)
-            pose = VehiclePose.from_euler(position, r, p_, y)
-        origin = None
-        if v.home is not None:
-            hx, hy, hz = v.home.position_ned_m
-            origin = ned_to_global(
-                -hx, -hy, -hz, v.home.latitude_deg, v.home.longitude_deg, v.home.altitude_amsl_m
-            )
-        elif self.global_origin is not None:
-            origin = self.global_origin[:3]
-        update = self.parser.parse(msg, pose=pose, home_wgs84=origin)
+        origin = self.global_origin[:3] if self.global_origin is not None else None
+        update = self.core.take_obstacle(msg, t, fallback_position=position, fallback_origin=origin)
         if update is not None and update.obstacles.count:
             self.out.obstacles_parsed += update.obstacles.count
             self.out.obstacle_ids.update(update.obstacles.ids)
-            self.store.upsert(_FEED_MAVLINK, update.obstacles, t, scan=update.scan)
 
 
 def _vec(x: float, y: float, z: float) -> FloatArray:

@@ -18,7 +18,6 @@ import asyncio
 import contextlib
 import gc
 import json
-import math
 import signal
 import socket
 import subprocess
@@ -29,16 +28,45 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Self
 
-from companion import demo
 from companion.io.tlog import LINK_SENT, TlogStats, iter_tlog
 from companion.link.codec import MavlinkCodec
-from companion.link.engage import BRAKE_HOLD_TYPE_MASK
 from companion.service import CompanionService
 from companion.settings import load_companion_config
+from fpid_harness import demo
+
+# the pure judging helpers live with the in-memory flights (tests/core_flight.py)
+from tests.core_flight import PX4_OFFBOARD, hspeed, is_brake
+
+__all__ = [
+    "HOST",
+    "PX4_OFFBOARD",
+    "ROOT",
+    "RelayLog",
+    "Seen",
+    "ServiceRun",
+    "TlogRecordMsg",
+    "UdpRelay",
+    "finish_sim_bridge",
+    "flight_story",
+    "hspeed",
+    "is_brake",
+    "log_until",
+    "pause_gc",
+    "read_tlog",
+    "reaped",
+    "resume_gc",
+    "running_service",
+    "start_companion",
+    "start_sim_bridge",
+    "stop_process",
+    "udp_port_bound",
+    "wait_for",
+    "wait_until_bound",
+    "write_companion_toml",
+]
 
 ROOT = Path(__file__).resolve().parents[2]
 HOST = "127.0.0.1"
-PX4_OFFBOARD = 6 << 16  # custom_mode of PX4's OFFBOARD (main mode 6)
 
 
 def udp_port_bound(port: int) -> bool:
@@ -53,7 +81,7 @@ def udp_port_bound(port: int) -> bool:
 def write_companion_toml(
     path: Path, *, endpoint: str, tlog: Path, mqtt_url: str | None = None
 ) -> Path:
-    """The demo's self-arming configuration (companion.demo), flying the crossing scenario."""
+    """The demo's self-arming configuration (fpid_harness.demo), flying the crossing scenario."""
     return demo.write_companion_toml(
         path, endpoint=endpoint, scenario="crossing", tlog=tlog, mqtt_url=mqtt_url
     )
@@ -356,22 +384,6 @@ def flight_story(companion_log: str, relay: RelayLog, t0: float) -> str:
             mode = h.msg.custom_mode
             lines.append(f"vehicle {h.wall_s - t0:+.3f} s: custom_mode {mode}")
     return "\n".join(lines[-60:])
-
-
-def is_brake(sp: Any) -> bool:
-    return (
-        int(sp.type_mask) == BRAKE_HOLD_TYPE_MASK
-        and sp.vx == 0.0
-        and sp.vy == 0.0
-        and sp.vz == 0.0
-        and sp.afx == 0.0
-        and sp.afy == 0.0
-        and sp.afz == 0.0
-    )
-
-
-def hspeed(msg: Any) -> float:
-    return math.hypot(float(msg.vx), float(msg.vy))
 
 
 @dataclass

@@ -23,11 +23,11 @@ from collections import Counter
 
 import aiomqtt
 
-from companion.demo import free_udp_port, metrics_from_tlog
 from companion.link.codec import MavlinkCodec, build_message
 from companion.obstacles.schema import PayloadProblem
-from companion.scenario.models import load_scenario
+from fpid_harness.demo import free_udp_port, metrics_from_tlog
 from sim_bridge.io.mqtt import DEFAULT_TOPIC
+from sim_bridge.scenario import load_scenario
 from tests.e2e.harness import (
     finish_sim_bridge,
     is_brake,

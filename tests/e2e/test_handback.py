@@ -15,9 +15,9 @@ import time
 
 import pytest
 
-from companion.demo import free_udp_port
 from companion.io.udp import UdpLink
 from companion.link.codec import MavlinkCodec, build_message
+from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     is_brake,

@@ -9,10 +9,10 @@ import socket
 
 import pytest
 
-from companion.demo import free_udp_port
 from companion.link.codec import MavlinkCodec
 from companion.service import CompanionService
 from companion.settings import load_companion_config
+from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import write_companion_toml
 
 

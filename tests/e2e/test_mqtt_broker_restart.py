@@ -18,9 +18,9 @@ from __future__ import annotations
 import asyncio
 import time
 
-from companion.demo import free_udp_port
 from companion.planner.types import ObstacleSet
 from companion.settings import FailsafeConfig
+from fpid_harness.demo import free_udp_port
 from sim_bridge.broadcast import MqttFeedConfig
 from tests.e2e.harness import (
     hspeed,
@@ -34,7 +34,9 @@ from tests.e2e.harness import (
 )
 
 MOVERS = {"bird_a", "bird_b", "drone_c", "balloon"}  # the crossing scenario's moving ones
-TTL_S = MqttFeedConfig().ttl_s  # what sim-bridge puts in each obstacle (1 s)
+_FEED_TTL_S = MqttFeedConfig().ttl_s  # what sim-bridge puts in each obstacle (1 s)
+assert _FEED_TTL_S is not None  # the default feed gives every obstacle a TTL
+TTL_S: float = _FEED_TTL_S
 FEED_STALE_S = FailsafeConfig().obstacle_feed_stale_s  # 2 s
 CAP_MPS = FailsafeConfig().feed_lost_speed_cap_mps  # 1 m/s
 OUTAGE_S = 3.0

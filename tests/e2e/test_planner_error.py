@@ -14,7 +14,10 @@ import asyncio
 import math
 import time
 
-from companion.demo import free_udp_port
+import pytest
+
+from companion.planner.types import ObstacleSet, Setpoint, VehicleState
+from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     is_brake,
     read_tlog,
@@ -29,6 +32,7 @@ from tests.e2e.harness import (
 FAULT_S = 1.0
 
 
+@pytest.mark.slow  # the same rules, in memory, in the default tier: tests/test_core.py
 async def test_planner_exception_brakes_logs_and_resumes_along_the_path(tmp_path, caplog):
     caplog.set_level("INFO", logger="companion")
     port = free_udp_port()
@@ -57,10 +61,10 @@ async def test_planner_exception_brakes_logs_and_resumes_along_the_path(tmp_path
             )
             x_fault = x()
 
-            def broken(*_args: object, **_kwargs: object) -> object:
+            def broken(_state: VehicleState, _obstacles: ObstacleSet) -> Setpoint:
                 raise RuntimeError("injected planner fault")
 
-            svc.planner.step = broken  # type: ignore[method-assign]
+            vars(svc.planner)["step"] = broken  # shadows the class's method on this instance
             t_fault = time.time()
             await asyncio.sleep(FAULT_S)
             x_hold, v_hold = x(), speed()

@@ -17,7 +17,7 @@ import time
 
 import pytest
 
-from companion.demo import free_udp_port
+from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,

@@ -17,7 +17,7 @@ import os
 import signal
 import time
 
-from companion.demo import free_udp_port
+from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     read_tlog,

@@ -19,8 +19,10 @@ import asyncio
 import itertools
 import time
 
-from companion.demo import free_udp_port
+import pytest
+
 from companion.settings import FailsafeConfig
+from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,
@@ -45,6 +47,7 @@ SPEED = 4.0
 SLACK_S = 0.35  # scheduling on a loaded 2-core machine
 
 
+@pytest.mark.slow  # the same rules, in memory, in the default tier: tests/test_core.py
 async def test_telemetry_outage_brakes_holds_and_resumes(tmp_path):
     port = free_udp_port()
     tlog = tmp_path / "flight.tlog"

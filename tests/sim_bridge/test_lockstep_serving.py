@@ -10,10 +10,10 @@ import threading
 
 import aiomqtt
 
-from companion.link.codec import MavlinkCodec
-from companion.obstacles.schema import decode_payload
-from companion.scenario.models import load_scenario
-from sim_bridge.lockstep_client import LockstepClient
+from companion.link.codec import MavlinkCodec, MavMessage
+from companion.obstacles.schema import ObstacleFeed, decode_payload
+from sim_bridge.lockstep_client import LockstepClient, LockstepResult
+from sim_bridge.scenario import load_scenario
 from sim_bridge.server import ServerConfig, serve
 
 SCENARIO = load_scenario("paper")
@@ -32,19 +32,26 @@ async def test_lockstep_serves_a_ground_station_and_the_mqtt_publisher(mqtt_brok
         duration_s=SECONDS,
         mqtt={"url": mqtt_broker.url, "topic": "test/lockstep", "rate_hz": 1000.0},
     )
-    result: dict = {}
+    result: dict[str, LockstepResult] = {}
     th = threading.Thread(target=lambda: result.update(r=peer.run(round(SECONDS * 1000))))
-    feeds: list = []
-    got: list = []
+    feeds: list[ObstacleFeed] = []
+    arrived = asyncio.Event()  # set at every payload the subscriber gets
+    got: list[MavMessage] = []
     ready = asyncio.Event()
-    addrs: list = []
+    addrs: list[tuple[str, int]] = []
 
     async def mqtt_listener() -> None:
         async with aiomqtt.Client(hostname="127.0.0.1", port=mqtt_broker.port) as client:
             await client.subscribe("test/lockstep")
             ready.set()
             async for message in client.messages:
-                feeds.append(decode_payload(bytes(message.payload)))  # noqa: PERF401 (endless)
+                feeds.append(decode_payload(bytes(message.payload)))
+                arrived.set()
+
+    async def received(n: int) -> None:
+        while len(feeds) < n:
+            arrived.clear()
+            await arrived.wait()
 
     async def ground_station() -> None:
         loop = asyncio.get_running_loop()
@@ -76,7 +83,9 @@ async def test_lockstep_serves_a_ground_station_and_the_mqtt_publisher(mqtt_brok
     th.start()
     try:
         stats = await asyncio.wait_for(serve(SCENARIO, cfg, on_ready=addrs.extend), 60)
-        await asyncio.sleep(0.3)  # the last datagrams and payloads in flight
+        # every payload the publisher completed reaches the subscriber: waited for (bounded)
+        await asyncio.wait_for(received(stats.mqtt["published"]), 10)
+        await asyncio.sleep(0.3)  # the ground station's last datagrams in flight
     finally:
         th.join(10)
         listener.cancel()
@@ -94,4 +103,14 @@ async def test_lockstep_serves_a_ground_station_and_the_mqtt_publisher(mqtt_brok
     assert len(feeds) >= 10
     ts = [f.t_s for f in feeds]
     assert ts == sorted(ts)
-    assert stats.mqtt["published"] >= len(feeds)
+    # the publisher's own accounting, read after the server stopped it: every payload
+    # offered was published, dropped, expired, or is still pending (PublisherStats). A
+    # publish the stop cancelled in mid-flight is not counted published though its bytes
+    # may have reached the broker already (it is the pending one, or it counts as dropped
+    # and a newer one is pending): what the subscriber got is every payload published and
+    # at most that one more
+    mqtt = stats.mqtt
+    print(f"lockstep serving: {len(feeds)} payloads received; publisher {mqtt}")
+    pending = mqtt["offered"] - mqtt["published"] - mqtt["dropped"] - mqtt["expired"]
+    assert pending in (0, 1)
+    assert mqtt["published"] <= len(feeds) <= mqtt["published"] + pending
