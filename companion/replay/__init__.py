@@ -1,7 +1,8 @@
 """``companion replay``: the planner open loop over a recorded flight (.tlog), and playback.
 
 Layers: :mod:`~companion.replay.timeline` and :mod:`~companion.replay.openloop` are the
-pure core (records in, decisions and comparisons out, time from the records);
+pure core (records in, decisions and comparisons out, time from the records; the records
+read by :mod:`companion.tlogread`, the one tlog reader, which the report uses too);
 :mod:`~companion.replay.summary` shapes the result; :mod:`~companion.replay.files`
 reads and writes files; :mod:`~companion.replay.player` plays telemetry to UDP;
 :mod:`~companion.replay.cli` is the command.

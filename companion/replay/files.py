@@ -18,25 +18,16 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Final
 
-from companion.errors import CompanionError
 from companion.io.tlog import LINK_SENT, TlogRecord, TlogStats, TlogWriter, iter_tlog
 from companion.link.codec import MavlinkCodec
+from companion.records import DIAGNOSTIC_NAMES
 from companion.replay.openloop import ReplayDecision, ReplayResult
-from companion.replay.timeline import DIAGNOSTIC_NAMES, Source, Timeline, TimelineBuilder
+from companion.replay.timeline import Source, Timeline, TimelineBuilder
+from companion.tlogread import NotATlogError, not_a_tlog
 
 __all__ = ["NotATlogError", "read_timeline", "write_replay_json", "write_replay_tlog"]
 
 _PROGRESS_EVERY: Final = 2048  # records between progress callbacks
-_DATAFLASH_MAGIC: Final = b"\xa3\x95"
-
-
-class NotATlogError(CompanionError):
-    """The file holds no MAVLink telemetry log (``reason`` says what it looks like)."""
-
-    def __init__(self, path: str, reason: str) -> None:
-        self.path = path
-        self.reason = reason
-        super().__init__(f"{path}: not a tlog: {reason}")
 
 
 def _records(
@@ -60,7 +51,8 @@ def read_timeline(
     companion_ids: Source = (1, 191),
     progress: Callable[[int], None] | None = None,
 ) -> Timeline:
-    """The timeline of the tlog at ``path``; :class:`NotATlogError` if it has no message.
+    """The timeline of the tlog at ``path``; :class:`~companion.tlogread.NotATlogError`
+    (the reader's, also importable from here) if it has no message.
 
     ``progress`` is called now and then with the bytes read so far.
     """
@@ -71,32 +63,8 @@ def read_timeline(
         add(ts, frame)
     tl = b.finish(stats)
     if tl.stats.messages == 0:
-        raise NotATlogError(str(path), _what_is_it(path, tl))
+        raise not_a_tlog(path, tl.stats)
     return tl
-
-
-def _what_is_it(path: Path, tl: Timeline) -> str:
-    size = path.stat().st_size
-    if size == 0:
-        return "the file is empty"
-    with path.open("rb") as fh:
-        head = fh.read(4096)
-    if head.startswith(_DATAFLASH_MAGIC):
-        return "it looks like an ArduPilot DataFlash log (.bin), not a telemetry log"
-    st = tl.stats
-    if st.records:
-        reasons = ", ".join(f"{k} {v}" for k, v in sorted(st.rejected_by_reason.items()))
-        return f"none of its {st.records} record(s) holds a valid MAVLink message ({reasons})"
-    try:
-        head.decode("utf-8")
-    except UnicodeDecodeError:
-        pass
-    else:
-        return "it is a text file"
-    return (
-        f"no record of an 8-byte timestamp and a MAVLink frame in its {size:,} bytes "
-        f"({st.garbage_bytes:,} bytes of garbage)"
-    )
 
 
 def _emit(w: TlogWriter, codec: MavlinkCodec, d: ReplayDecision) -> None:

@@ -24,9 +24,9 @@ import asyncio
 import math
 from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
-from typing import Final
+from typing import Final, NamedTuple
 
-from companion.obstacles.record import RECORDER_COMPONENT_ID
+from companion.records import RECORDER_COMPONENT_ID
 from companion.replay.timeline import Timeline
 
 __all__ = ["MAX_GAP_S", "PlayStats", "play", "play_udp", "playback_frames"]
@@ -41,6 +41,30 @@ class PlayStats:
     late_frames: int = 0  # sent more than 50 ms after their time
     max_late_s: float = 0.0
     duration_s: float = 0.0
+
+
+class _VehicleRange(NamedTuple):
+    """The records of one session with a vehicle: what of them is the vehicle's."""
+
+    first_index: int
+    last_index: int
+    system: int  # the vehicle's system id: its frames are those of this system...
+    excluded: frozenset[int]  # ...except these sources (system << 8 | component)
+
+
+def _vehicle_ranges(timeline: Timeline, companion_ids: tuple[int, int]) -> list[_VehicleRange]:
+    """One range per session that has a vehicle, in the timeline's order."""
+    ranges: list[_VehicleRange] = []
+    for s in timeline.sessions:
+        if s.vehicle is None:
+            continue
+        others = {a << 8 | b for a, b in s.controllers | s.setpoint_sources}
+        # and the recorded companion's record-only frames (its recorder, tlog only)
+        others |= {a << 8 | RECORDER_COMPONENT_ID for a, _ in s.controllers}
+        others.add(companion_ids[0] << 8 | companion_ids[1])
+        others.discard(s.vehicle[0] << 8 | s.vehicle[1])
+        ranges.append(_VehicleRange(s.first_index, s.last_index, s.vehicle[0], frozenset(others)))
+    return ranges
 
 
 def playback_frames(
@@ -58,23 +82,14 @@ def playback_frames(
         raise ValueError(f"max_gap_s = {max_gap_s!r}: must be >= 0")
     sources = timeline.record_sources
     rejected = timeline.rejected_indices
-    ranges: list[tuple[int, int, int, frozenset[int]]] = []
-    for s in timeline.sessions:
-        if s.vehicle is None:
-            continue
-        others = {a << 8 | b for a, b in s.controllers | s.setpoint_sources}
-        # and the recorded companion's record-only frames (its recorder, tlog only)
-        others |= {a << 8 | RECORDER_COMPONENT_ID for a, _ in s.controllers}
-        others.add(companion_ids[0] << 8 | companion_ids[1])
-        others.discard(s.vehicle[0] << 8 | s.vehicle[1])
-        ranges.append((s.first_index, s.last_index, s.vehicle[0], frozenset(others)))
+    ranges = _vehicle_ranges(timeline, companion_ids)
     out: list[tuple[float, bytes]] = []
     k = 0
     offset = 0.0
     last_us: int | None = None
     gap_us = max_gap_s * 1e6
     for i, (ts, frame) in enumerate(records):
-        while k < len(ranges) and i > ranges[k][1]:
+        while k < len(ranges) and i > ranges[k].last_index:
             k += 1
         if k == len(ranges):
             break

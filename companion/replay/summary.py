@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Final
 
 from companion.link.codec import dialect
@@ -24,70 +25,100 @@ def _rl(v: list[float] | None, nd: int = 6) -> list[float] | None:
     return None if v is None else [round(x, nd) for x in v]
 
 
+def _session_rows(timeline: Timeline, result: ReplayResult) -> list[dict[str, Any]]:
+    """One JSON-ready object per session: what the log held, what the replay did."""
+    return [
+        {
+            "number": s.number,
+            "start_us": s.start_us,
+            "duration_s": round(s.duration_s, 3),
+            "messages": s.messages,
+            "vehicle": f"{s.vehicle[0]}/{s.vehicle[1]}" if s.vehicle else None,
+            "autopilot": _AUTOPILOTS.get(s.autopilot or -1, s.autopilot),
+            "vehicle_type": s.vehicle_type,
+            "position_source": rs.position_source,
+            "timing": rs.timing,
+            "local_positions": s.local_positions,
+            "global_positions": s.global_positions,
+            "decisions": rs.decisions,
+            "planned_steps": rs.planned_steps,
+            "recorded_setpoints": rs.recorded_setpoints,
+        }
+        for s, rs in zip(timeline.sessions, result.sessions, strict=True)
+    ]
+
+
+def _log_warnings(timeline: Timeline) -> list[str]:
+    """The warnings about the log itself: no vehicle or positions, sessions, truncation."""
+    out: list[str] = []
+    if not any(s.vehicle for s in timeline.sessions):
+        out.append("no autopilot HEARTBEAT: no vehicle to replay")
+    elif not any(s.local_positions or s.global_positions for s in timeline.sessions):
+        out.append("no LOCAL_POSITION_NED or GLOBAL_POSITION_INT from the vehicle")
+    if len(timeline.sessions) > 1:
+        out.append(
+            f"{len(timeline.sessions)} sessions (gaps or reboots): "
+            "the planner was reset at each one"
+        )
+    return out
+
+
+def _replay_warnings(timeline: Timeline, result: ReplayResult) -> list[str]:
+    """The warnings about the replay: nothing to compare, truncation, errors, feeds."""
+    out: list[str] = []
+    if result.recorded_setpoints and not result.diff.compared:
+        out.append("the log's setpoints command no velocity (position targets): nothing to compare")
+    st = timeline.stats
+    if st.truncated:
+        out.append(f"the last record is truncated ({st.truncated_bytes} bytes skipped)")
+    if result.planner_errors:
+        out.append(f"{len(result.planner_errors)} planner errors: braked and held")
+    if result.feed_problems:
+        out.append(
+            f"{sum(result.feed_problems.values())} recorded MQTT feeds could not be replayed "
+            f"({', '.join(f'{k} {v}' for k, v in sorted(result.feed_problems.items()))}): "
+            "decisions after them may differ"
+        )
+    return out
+
+
+def _feed_records_bad(timeline: Timeline, result: ReplayResult) -> dict[str, int]:
+    """Unusable recorded MQTT feed records by kind: the replay's and the timeline's."""
+    feed_bad = dict(result.feed_problems)
+    for kind, n in timeline.feed_problems.items():
+        feed_bad[kind.value] = feed_bad.get(kind.value, 0) + n
+    return feed_bad
+
+
 def summarize(
     timeline: Timeline,
     result: ReplayResult,
     *,
     file: str,
     config: str,
+    mission: str | None = None,
+    mission_source: str | None = None,
+    warnings: Sequence[str] = (),
     outputs: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """One JSON-ready object: what was read, what was replayed, how it compares."""
+    """One JSON-ready object: what was read, what was replayed, how it compares.
+
+    ``mission``: the name of the mission replayed, ``mission_source`` where it came from;
+    ``warnings``: the caller's (about the mission), listed before the summary's own."""
     st = timeline.stats
     diff = result.diff.summary()
-    sessions = []
-    for s, rs in zip(timeline.sessions, result.sessions, strict=True):
-        sessions.append(
-            {
-                "number": s.number,
-                "start_us": s.start_us,
-                "duration_s": round(s.duration_s, 3),
-                "messages": s.messages,
-                "vehicle": f"{s.vehicle[0]}/{s.vehicle[1]}" if s.vehicle else None,
-                "autopilot": _AUTOPILOTS.get(s.autopilot or -1, s.autopilot),
-                "vehicle_type": s.vehicle_type,
-                "position_source": rs.position_source,
-                "timing": rs.timing,
-                "local_positions": s.local_positions,
-                "global_positions": s.global_positions,
-                "decisions": rs.decisions,
-                "planned_steps": rs.planned_steps,
-                "recorded_setpoints": rs.recorded_setpoints,
-            }
-        )
-    warnings: list[str] = []
-    if not any(s.vehicle for s in timeline.sessions):
-        warnings.append("no autopilot HEARTBEAT: no vehicle to replay")
-    elif not any(s.local_positions or s.global_positions for s in timeline.sessions):
-        warnings.append("no LOCAL_POSITION_NED or GLOBAL_POSITION_INT from the vehicle")
-    if len(timeline.sessions) > 1:
-        warnings.append(
-            f"{len(timeline.sessions)} sessions (gaps or reboots): "
-            "the planner was reset at each one"
-        )
-    if result.recorded_setpoints and not result.diff.compared:
-        warnings.append(
-            "the log's setpoints command no velocity (position targets): nothing to compare"
-        )
-    if st.truncated:
-        warnings.append(f"the last record is truncated ({st.truncated_bytes} bytes skipped)")
-    if result.planner_errors:
-        warnings.append(f"{len(result.planner_errors)} planner errors: braked and held")
-    feed_bad = dict(result.feed_problems)
-    for kind, n in timeline.feed_problems.items():
-        feed_bad[kind.value] = feed_bad.get(kind.value, 0) + n
-    if result.feed_problems:
-        warnings.append(
-            f"{sum(result.feed_problems.values())} recorded MQTT feeds could not be replayed "
-            f"({', '.join(f'{k} {v}' for k, v in sorted(result.feed_problems.items()))}): "
-            "decisions after them may differ"
-        )
+    sessions = _session_rows(timeline, result)
+    warnings = [*warnings, *_log_warnings(timeline), *_replay_warnings(timeline, result)]
+    feed_bad = _feed_records_bad(timeline, result)
     bad_by_kind = dict(st.rejected_by_reason)
     if st.framing_bad_regions:
         bad_by_kind["bad_framing"] = st.framing_bad_regions
     return {
         "file": file,
         "config": config,
+        "mission": mission,
+        "mission_source": mission_source,
+        "log_missions": list(timeline.missions),
         "messages": st.messages,
         "records": st.records,
         "bad_records": st.bad_records,
@@ -134,8 +165,10 @@ def format_summary(s: dict[str, Any]) -> str:
     """A few lines for a terminal."""
     bad = s["bad_records_by_kind"]
     bad_txt = ", ".join(f"{k} {v}" for k, v in sorted(bad.items()))
+    mission = s.get("mission")
     lines = [
-        f"replay {s['file']} with {s['config']}",
+        f"replay {s['file']} with {s['config']}"
+        + (f", mission {mission} ({s.get('mission_source')})" if mission else ""),
         f"  read      {s['messages']:,} messages ({s['mavlink1_frames']:,} MAVLink 1, "
         f"{s['mavlink2_frames']:,} MAVLink 2); {s['bad_records']:,} bad records skipped"
         + (f" ({bad_txt})" if bad_txt else "")

@@ -4,16 +4,19 @@ Theory of operation
 -------------------
 A :class:`TimelineBuilder` is fed the records of a tlog in file order (``add(timestamp_us,
 frame)``, e.g. from :func:`companion.io.tlog.iter_tlog`); it never reads a file or a clock.
-Every frame is decoded by one :class:`~companion.link.codec.MavlinkCodec` (MAVLink 1 and 2,
-any system id, CRC checked against the ``ardupilotmega`` dialect), and :meth:`finish`
-returns a :class:`Timeline`:
+It reads them through the one tlog reader, :class:`companion.tlogread.TlogDecoder`, which
+decodes every frame (one :class:`~companion.link.codec.MavlinkCodec`: MAVLink 1 and 2, any
+system id, CRC checked against the ``ardupilotmega`` dialect), splits the log into
+sessions and names each session's vehicle by the rules :mod:`companion.tlogread` keeps
+(the report reads logs by the same rules). :meth:`finish` returns a :class:`Timeline`:
 
-* **counts** (:class:`ReadStats`): records, valid messages, MAVLink 1 / 2 frames, and the
-  *bad records*: the bad regions the tlog framing skipped (``iter_tlog``'s ``bad_records``)
-  plus the well-framed records the codec rejected (CRC mismatch, unknown message id,
-  malformed...), by reason. A truncated last record is counted apart (``truncated``): a
-  log cut short by a killed recorder is not corrupt. These are the numbers pymavlink's
-  ``BAD_DATA`` gives for the same files (``tests/data/tlogs/SOURCES.md``).
+* **counts** (:class:`~companion.tlogread.ReadStats`): records, valid messages, MAVLink 1
+  / 2 frames, and the *bad records*: the bad regions the tlog framing skipped
+  (``iter_tlog``'s ``bad_records``) plus the well-framed records the codec rejected (CRC
+  mismatch, unknown message id, malformed...), by reason. A truncated last record is
+  counted apart (``truncated``): a log cut short by a killed recorder is not corrupt.
+  These are the numbers pymavlink's ``BAD_DATA`` gives for the same files
+  (``tests/data/tlogs/SOURCES.md``).
 * **sessions** (:class:`Session`): MAVProxy appends to the same file across runs, so one
   tlog can hold several sessions hours apart. A new session begins when the record clock
   jumps by more than :data:`SESSION_GAP_S` either way, or when the vehicle's
@@ -26,6 +29,8 @@ returns a :class:`Timeline`:
 * **the recorded companion** of each session: the sources of the ``FPID_KA``
   NAMED_VALUE_FLOAT the companion daemon sends after every decision. A session that has
   one is one of the project's own flights; its decisions can be replayed one for one.
+* **the missions** the daemon's runs in the log flew (``Timeline.missions``, the names of
+  their ``FPID mission:`` records, in file order).
 * **events**: only the messages the replay reads (:data:`KEPT_MESSAGE_IDS`), with their
   record index and timestamp (MAVProxy's link bits, the low 2 bits, cleared and kept
   apart), and the markers of the recorded MQTT feeds. Everything else is counted and
@@ -52,50 +57,66 @@ from dataclasses import dataclass, field
 from typing import Final, NamedTuple
 
 from companion.io.tlog import LINK_RECEIVED, TlogStats
-from companion.link.codec import MAGIC_V1, MavlinkCodec, MavMessage, dialect
-from companion.link.vehicle import VehicleTracker
-from companion.obstacles.feed_record import (
+from companion.link.codec import MavMessage
+from companion.obstacles.feed_record import FeedProblem, FeedRecordReader, RecordedFeed
+from companion.records import (
+    DIAGNOSTIC_NAMES,
+    DIAGNOSTIC_PREFIX,
     FEED_DATA,
     FEED_MARK,
-    FeedProblem,
-    FeedRecordReader,
-    RecordedFeed,
+    MSG_ADSB_VEHICLE,
+    MSG_ATTITUDE,
+    MSG_GLOBAL_POSITION_INT,
+    MSG_HEARTBEAT,
+    MSG_HOME_POSITION,
+    MSG_LOCAL_POSITION_NED,
+    MSG_NAMED_VALUE_FLOAT,
+    MSG_OBSTACLE_DISTANCE,
+    MSG_OBSTACLE_DISTANCE_3D,
+    MSG_SET_POSITION_TARGET_LOCAL_NED,
+    MSG_STATUSTEXT,
+    MSG_TUNNEL,
+    OBSTACLE_MESSAGE_IDS,
 )
-from companion.obstacles.record import MISSION_PREFIX, RECORDER_COMPONENT_ID
+from companion.tlogread import (
+    REBOOT_STEP_MS,
+    SESSION_GAP_S,
+    ReadStats,
+    SessionSpan,
+    Source,
+    TlogDecoder,
+    mission_name,
+)
 
 __all__ = [
+    # the tlog vocabulary (companion.records), as the replay's modules import it from here
+    "DIAGNOSTIC_NAMES",
     "KEPT_MESSAGE_IDS",
+    "MSG_ADSB_VEHICLE",
+    "MSG_ATTITUDE",
+    "MSG_GLOBAL_POSITION_INT",
+    "MSG_HEARTBEAT",
+    "MSG_HOME_POSITION",
+    "MSG_LOCAL_POSITION_NED",
+    "MSG_NAMED_VALUE_FLOAT",
+    "MSG_OBSTACLE_DISTANCE",
+    "MSG_OBSTACLE_DISTANCE_3D",
+    "MSG_SET_POSITION_TARGET_LOCAL_NED",
+    "MSG_STATUSTEXT",
+    "MSG_TUNNEL",
+    "OBSTACLE_MESSAGE_IDS",
+    # the reader's rules (companion.tlogread)
     "REBOOT_STEP_MS",
     "SESSION_GAP_S",
     "Event",
     "ReadStats",
     "Session",
+    "Source",
     "Timeline",
     "TimelineBuilder",
     "build_timeline",
 ]
 
-#: A silence (or a step back) of the record clock longer than this starts a new session.
-SESSION_GAP_S: Final = 60.0
-#: The vehicle's time_boot_ms stepping back by more than this is a reboot: a new session.
-REBOOT_STEP_MS: Final = 1000
-
-MSG_HEARTBEAT: Final = int(dialect.MAVLINK_MSG_ID_HEARTBEAT)
-MSG_ATTITUDE: Final = int(dialect.MAVLINK_MSG_ID_ATTITUDE)
-MSG_LOCAL_POSITION_NED: Final = int(dialect.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
-MSG_GLOBAL_POSITION_INT: Final = int(dialect.MAVLINK_MSG_ID_GLOBAL_POSITION_INT)
-MSG_HOME_POSITION: Final = int(dialect.MAVLINK_MSG_ID_HOME_POSITION)
-MSG_SET_POSITION_TARGET_LOCAL_NED: Final = int(dialect.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED)
-MSG_NAMED_VALUE_FLOAT: Final = int(dialect.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT)
-MSG_OBSTACLE_DISTANCE: Final = int(dialect.MAVLINK_MSG_ID_OBSTACLE_DISTANCE)
-MSG_OBSTACLE_DISTANCE_3D: Final = int(dialect.MAVLINK_MSG_ID_OBSTACLE_DISTANCE_3D)
-MSG_ADSB_VEHICLE: Final = int(dialect.MAVLINK_MSG_ID_ADSB_VEHICLE)
-MSG_TUNNEL: Final = int(dialect.MAVLINK_MSG_ID_TUNNEL)
-MSG_STATUSTEXT: Final = int(dialect.MAVLINK_MSG_ID_STATUSTEXT)
-
-OBSTACLE_MESSAGE_IDS: Final = frozenset(
-    {MSG_OBSTACLE_DISTANCE, MSG_OBSTACLE_DISTANCE_3D, MSG_ADSB_VEHICLE}
-)
 #: The messages a timeline keeps (NAMED_VALUE_FLOAT only the companion's ``FPID_*``).
 KEPT_MESSAGE_IDS: Final = frozenset(
     {
@@ -109,12 +130,7 @@ KEPT_MESSAGE_IDS: Final = frozenset(
         *OBSTACLE_MESSAGE_IDS,
     }
 )
-#: The companion's diagnostics, in the order it sends them after each decision.
-DIAGNOSTIC_NAMES: Final = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
-_DIAGNOSTIC_PREFIX: Final = "FPID_"
-_POSITION_IDS: Final = frozenset({MSG_LOCAL_POSITION_NED, MSG_GLOBAL_POSITION_INT})
-
-Source = tuple[int, int]
+_FEED_TYPES: Final = (FEED_MARK, FEED_DATA)
 
 
 class Event(NamedTuple):
@@ -126,52 +142,18 @@ class Event(NamedTuple):
     msg: MavMessage
 
 
-_MAX_T_US = (1 << 63) - 4  # the largest stamp the timeline keeps (int64, link bits 0)
-
-
 @dataclass(slots=True)
-class ReadStats:
-    """What the tlog held (see the module notes for what counts as a bad record)."""
+class Session(SessionSpan):
+    """A stretch of the log without a long gap or a reboot (see the module notes): its
+    span and vehicle (:class:`~companion.tlogread.SessionSpan`) and what the replay reads
+    of it."""
 
-    records: int = 0
-    messages: int = 0
-    mavlink1: int = 0
-    mavlink2: int = 0
-    rejected_frames: int = 0  # well framed, refused by the codec
-    rejected_by_reason: dict[str, int] = field(default_factory=dict)
-    framing_bad_regions: int = 0  # iter_tlog's bad regions
-    garbage_bytes: int = 0
-    truncated: int = 0
-    truncated_bytes: int = 0
-    lost: int = 0  # gaps in the senders' sequence numbers
-
-    @property
-    def bad_records(self) -> int:
-        return self.framing_bad_regions + self.rejected_frames
-
-
-@dataclass(slots=True)
-class Session:
-    """A stretch of the log without a long gap (see the module notes)."""
-
-    number: int
-    first_index: int
-    start_us: int
-    end_us: int = 0
-    last_index: int = 0
     messages: int = 0
     events: list[Event] = field(default_factory=list)
-    vehicle: Source | None = None
-    autopilot: int | None = None
-    vehicle_type: int | None = None
     local_positions: int = 0  # LOCAL_POSITION_NED from the vehicle
     global_positions: int = 0  # GLOBAL_POSITION_INT from the vehicle
     controllers: set[Source] = field(default_factory=set)  # recorded companions
     setpoint_sources: set[Source] = field(default_factory=set)
-
-    @property
-    def duration_s(self) -> float:
-        return (self.end_us - self.start_us) / 1e6
 
 
 @dataclass(slots=True)
@@ -186,6 +168,7 @@ class Timeline:
     record_t_us: array[int] = field(default_factory=lambda: array("q"))  # per record, us
     feeds: dict[int, RecordedFeed] = field(default_factory=dict)  # by marker record index
     feed_problems: dict[FeedProblem, int] = field(default_factory=dict)
+    missions: list[str] = field(default_factory=list)  # "FPID mission:" names, file order
 
 
 class TimelineBuilder:
@@ -196,14 +179,8 @@ class TimelineBuilder:
     """
 
     def __init__(self, *, companion_ids: Source = (1, 191)) -> None:
-        self._companion = companion_ids
-        self._codec = MavlinkCodec(system_id=255, component_id=250)
-        self.stats = ReadStats()
-        self._sessions: list[Session] = []
-        self._session: Session | None = None
-        self._tracker: VehicleTracker | None = None
-        self._last_t_us: int | None = None
-        self._last_boot_ms: int | None = None
+        self._decoder = TlogDecoder(Session, companion_ids=companion_ids)
+        self.stats = self._decoder.stats
         self._sources: dict[Source, int] = {}
         self._rejected: list[int] = []
         self._sizes: array[int] = array("H")
@@ -212,104 +189,53 @@ class TimelineBuilder:
         self._t_us: array[int] = array("q")
         self._rx_count = 0
         self._feeds = FeedRecordReader()
-        self._index = 0
+        self._missions: list[str] = []
 
     @property
     def records(self) -> int:
-        return self._index
+        return self._decoder.index + 1
 
     def add(self, timestamp_us: int, frame: bytes) -> None:
         """Take one record (its stored timestamp, link bits included, and its frame)."""
-        index = self._index
-        self._index = index + 1
-        st = self.stats
-        st.records += 1
-        # a corrupted stamp can be any 64-bit value: beyond year 292,000 it is held there
-        # (signed 64-bit microseconds), so the timeline's arrays and arithmetic stay valid
-        t_us = min(timestamp_us & ~3, _MAX_T_US)
+        dec = self._decoder
+        msg = dec.add(timestamp_us, frame)
+        index = dec.index
         if timestamp_us & 3 == LINK_RECEIVED:
             self._rx_count += 1
         self._rx_ordinal.append(self._rx_count)
-        self._t_us.append(t_us)
-        last = self._last_t_us
-        session = self._session
-        if session is None or (last is not None and abs(t_us - last) > SESSION_GAP_S * 1e6):
-            session = self._new_session(index, t_us)
-        self._last_t_us = t_us
-        prev_end = (session.end_us, session.last_index)
-        session.end_us = t_us
-        session.last_index = index
+        self._t_us.append(dec.t_us)
         self._sizes.append(len(frame))
-        msg = self._codec.receive_frame(frame)
         if msg is None:
             self._record_sources.append(0)
-            st.rejected_frames += 1
-            err = self._codec.last_error
-            reason = err.reason.value if err is not None else "rejected"
-            st.rejected_by_reason[reason] = st.rejected_by_reason.get(reason, 0) + 1
             self._rejected.append(index)
             return
-        st.messages += 1
-        if frame[0] == MAGIC_V1:
-            st.mavlink1 += 1
-        else:
-            st.mavlink2 += 1
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         self._record_sources.append(src[0] << 8 | src[1])
         sources = self._sources
         sources[src] = sources.get(src, 0) + 1
-        mid = msg.get_msgId()
-        if mid in _POSITION_IDS and src == session.vehicle:
-            boot = int(msg.time_boot_ms)
-            lb = self._last_boot_ms
-            if lb is not None and boot < lb - REBOOT_STEP_MS:
-                # a reboot: the new session finds its vehicle again at the next HEARTBEAT
-                session.end_us, session.last_index = prev_end
-                session = self._new_session(index, t_us)
-                session.end_us = t_us
-                session.last_index = index
-            else:
-                if mid == MSG_LOCAL_POSITION_NED:
-                    session.local_positions += 1
-                else:
-                    session.global_positions += 1
-                self._last_boot_ms = boot
+        session = dec.session
         session.messages += 1
-        if mid not in KEPT_MESSAGE_IDS:
-            if mid == MSG_TUNNEL and int(msg.payload_type) in (FEED_MARK, FEED_DATA):
-                if self._feeds.feed(msg, index, t_us) is not None:
-                    session.events.append(Event(index, t_us, timestamp_us & 3, msg))
-            elif (
-                mid == MSG_STATUSTEXT
-                and src[1] == RECORDER_COMPONENT_ID
-                and str(msg.text).startswith(MISSION_PREFIX)
+        mid = msg.get_msgId()
+        if mid in KEPT_MESSAGE_IDS:
+            self._keep(session, Event(index, dec.t_us, timestamp_us & 3, msg), mid, src)
+        elif mid == MSG_TUNNEL:
+            if (
+                int(msg.payload_type) in _FEED_TYPES
+                and self._feeds.feed(msg, index, dec.t_us) is not None
             ):
+                session.events.append(Event(index, dec.t_us, timestamp_us & 3, msg))
+        elif mid == MSG_STATUSTEXT:
+            name = mission_name(msg)
+            if name is not None:
                 self._rx_count = 0  # a daemon run begins: it counts from 0
-            return
-        if mid == MSG_NAMED_VALUE_FLOAT:
-            name = msg.name
-            if not isinstance(name, str) or not name.startswith(_DIAGNOSTIC_PREFIX):
-                return
-            if name == DIAGNOSTIC_NAMES[0]:
-                session.controllers.add(src)
-        elif mid == MSG_HEARTBEAT:
-            self._heartbeat(session, msg)
-        elif mid == MSG_SET_POSITION_TARGET_LOCAL_NED:
-            session.setpoint_sources.add(src)
-        session.events.append(Event(index, t_us, timestamp_us & 3, msg))
+                self._missions.append(name)
 
     def finish(self, tlog_stats: TlogStats | None = None) -> Timeline:
         """The timeline; ``tlog_stats`` adds what the framing skipped (iter_tlog's stats)."""
-        st = self.stats
-        st.lost = self._codec.stats.lost
-        if tlog_stats is not None:
-            st.framing_bad_regions = tlog_stats.bad_records
-            st.garbage_bytes = tlog_stats.garbage_bytes
-            st.truncated = tlog_stats.truncated
-            st.truncated_bytes = tlog_stats.truncated_bytes
+        dec = self._decoder
         return Timeline(
-            st,
-            list(self._sessions),
+            dec.finish(tlog_stats),
+            list(dec.sessions),
             dict(self._sources),
             frozenset(self._rejected),
             self._sizes,
@@ -318,28 +244,27 @@ class TimelineBuilder:
             self._t_us,
             dict(self._feeds.feeds),
             dict(self._feeds.problems),
+            list(self._missions),
         )
 
     # ------------------------------------------------------------------ internals
-    def _new_session(self, index: int, t_us: int) -> Session:
-        s = Session(number=len(self._sessions) + 1, first_index=index, start_us=t_us)
-        self._sessions.append(s)
-        self._session = s
-        self._tracker = VehicleTracker(
-            companion_system_id=self._companion[0], companion_component_id=self._companion[1]
-        )
-        self._last_boot_ms = None
-        return s
-
-    def _heartbeat(self, session: Session, msg: MavMessage) -> None:
-        tracker = self._tracker
-        if tracker is None or tracker.known:
-            return
-        tracker.handle(msg, 0.0)
-        if tracker.system_id is not None and tracker.component_id is not None:
-            session.vehicle = (tracker.system_id, tracker.component_id)
-            session.autopilot = int(msg.autopilot)
-            session.vehicle_type = int(msg.type)
+    def _keep(self, session: Session, ev: Event, mid: int, src: Source) -> None:
+        """A message of :data:`KEPT_MESSAGE_IDS`: counted and kept as an event."""
+        msg = ev.msg
+        if mid == MSG_NAMED_VALUE_FLOAT:
+            name = msg.name
+            if not isinstance(name, str) or not name.startswith(DIAGNOSTIC_PREFIX):
+                return
+            if name == DIAGNOSTIC_NAMES[0]:
+                session.controllers.add(src)
+        elif mid == MSG_SET_POSITION_TARGET_LOCAL_NED:
+            session.setpoint_sources.add(src)
+        elif src == session.vehicle:
+            if mid == MSG_LOCAL_POSITION_NED:
+                session.local_positions += 1
+            elif mid == MSG_GLOBAL_POSITION_INT:
+                session.global_positions += 1
+        session.events.append(ev)
 
 
 def build_timeline(

@@ -15,6 +15,7 @@ import argparse
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from companion.errors import ConfigError
 from companion.report.analysis import (
@@ -23,9 +24,13 @@ from companion.report.analysis import (
     obstacle_tracks,
     summarize,
 )
-from companion.report.data import FlightData, NotATlogError, read_flight
+from companion.report.data import FlightData, ObstacleTrack, read_flight
 from companion.report.figures import FigureEntry, render_flight, render_rule_surfaces
 from companion.report.html import ReportPage, write_index
+from companion.tlogread import NotATlogError
+
+if TYPE_CHECKING:
+    from companion.fuzzy import FuzzyConfig
 
 __all__ = [
     "EXIT_BAD_INPUT",
@@ -79,6 +84,77 @@ def matplotlib_missing() -> str | None:
     return None
 
 
+def _load_fis(fis: Path | None) -> FuzzyConfig | None:
+    """The fuzzy system of ``--fis`` (ConfigError when it is bad), or None without one."""
+    if fis is None:
+        return None
+    from companion.fuzzy import load_fuzzy_config  # noqa: PLC0415
+
+    return load_fuzzy_config(fis)
+
+
+def _read_tlog(tlog: Path | None) -> FlightData | None:
+    """The flight in ``tlog`` (ReportError when it cannot be read), or None without one."""
+    if tlog is None:
+        return None
+    try:
+        return read_flight(tlog)
+    except NotATlogError as exc:
+        raise ReportError(str(exc)) from None
+    except OSError as exc:
+        raise ReportError(f"{tlog}: cannot read ({exc.strerror or exc})") from None
+
+
+def _obstacle_kind(tracks: list[ObstacleTrack]) -> str:
+    """Where the obstacles drawn came from, for the page's note (ReportPage.obstacle_kind)."""
+    kind = tracks[0].source if tracks else ""
+    if kind not in ("record", "scenario"):
+        kind = "log" if tracks else ""
+    return kind
+
+
+def _several_missions_note(data: FlightData) -> str | None:
+    if len(set(data.missions)) <= 1:
+        return None
+    return (
+        "the log holds several daemon sessions with different missions ("
+        + ", ".join(dict.fromkeys(data.missions))
+        + f"): the first, {data.mission!r}, gives the nominal path and limits"
+    )
+
+
+def _report_flight(
+    page: ReportPage, data: FlightData, config: Path | None, out_dir: Path, dpi: float
+) -> ReportConfig:
+    """Fill ``page`` with the flight (its notes, summary and figures, drawn in ``out_dir``);
+    return the report configuration used."""
+    notes = page.notes
+    cfg, cfg_notes = load_report_config(
+        config, recorded_by_companion=data.recorded_by_companion, mission=data.mission
+    )
+    notes.extend(cfg_notes)
+    missions_note = _several_missions_note(data)
+    if missions_note is not None:
+        notes.append(missions_note)
+    tracks, source = obstacle_tracks(data, cfg)
+    if data.record_incomplete:
+        notes.append(
+            f"{data.record_incomplete} incomplete obstacle record snapshot(s) (a lost "
+            "frame or a cut log) were dropped, not guessed at"
+        )
+    page.title = f"Flight report: {data.path.name}"
+    page.data, page.config, page.obstacle_source = data, cfg, source
+    page.obstacle_kind = _obstacle_kind(tracks)
+    page.windows = summarize(data, cfg, tracks)
+    if not data.has_position:
+        notes.append(
+            "no position data (LOCAL_POSITION_NED or GLOBAL_POSITION_INT) in this log: "
+            "the flight figures are skipped; the log facts and message counts are below"
+        )
+    page.figures.extend(render_flight(data, cfg, tracks, source, out_dir, dpi))
+    return cfg
+
+
 def make_report(
     tlog: Path | None,
     out_dir: Path,
@@ -91,19 +167,8 @@ def make_report(
     configuration file."""
     if tlog is None and fis is None:
         raise ReportError("give a .tlog to report on, or --fis TOML for the rule surfaces")
-    fuzzy = None
-    if fis is not None:
-        from companion.planner.fuzzy import load_fuzzy_config  # noqa: PLC0415
-
-        fuzzy = load_fuzzy_config(fis)
-    data: FlightData | None = None
-    if tlog is not None:
-        try:
-            data = read_flight(tlog)
-        except NotATlogError as exc:
-            raise ReportError(str(exc)) from None
-        except OSError as exc:
-            raise ReportError(f"{tlog}: cannot read ({exc.strerror or exc})") from None
+    fuzzy = _load_fis(fis)
+    data = _read_tlog(tlog)
     out_dir.mkdir(parents=True, exist_ok=True)
     figures: list[FigureEntry] = []
     notes: list[str] = []
@@ -112,35 +177,7 @@ def make_report(
     if fuzzy is not None and fis is not None:
         figures.append(render_rule_surfaces(fuzzy, out_dir, dpi, str(fis)))
     if data is not None:
-        cfg, cfg_notes = load_report_config(
-            config, recorded_by_companion=data.recorded_by_companion, mission=data.mission
-        )
-        notes.extend(cfg_notes)
-        if len(set(data.missions)) > 1:
-            notes.append(
-                "the log holds several daemon sessions with different missions ("
-                + ", ".join(dict.fromkeys(data.missions))
-                + f"): the first, {data.mission!r}, gives the nominal path and limits"
-            )
-        tracks, source = obstacle_tracks(data, cfg)
-        if data.record_incomplete:
-            notes.append(
-                f"{data.record_incomplete} incomplete obstacle record snapshot(s) (a lost "
-                "frame or a cut log) were dropped, not guessed at"
-            )
-        result_cfg = cfg
-        page.title = f"Flight report: {data.path.name}"
-        page.data, page.config, page.obstacle_source = data, cfg, source
-        page.obstacle_kind = tracks[0].source if tracks else ""
-        if page.obstacle_kind not in ("record", "scenario"):
-            page.obstacle_kind = "log" if tracks else ""
-        page.windows = summarize(data, cfg, tracks)
-        if not data.has_position:
-            notes.append(
-                "no position data (LOCAL_POSITION_NED or GLOBAL_POSITION_INT) in this log: "
-                "the flight figures are skipped; the log facts and message counts are below"
-            )
-        figures.extend(render_flight(data, cfg, tracks, source, out_dir, dpi))
+        result_cfg = _report_flight(page, data, config, out_dir, dpi)
     elif fis is not None:
         page.title = f"Fuzzy rule surfaces: {fis.name}"
     index = write_index(page, out_dir)

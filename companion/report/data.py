@@ -3,25 +3,31 @@
 Theory of operation
 -------------------
 :func:`read_flight` makes one pass over the file with :func:`companion.io.tlog.iter_tlog`
-and :class:`companion.link.codec.MavlinkCodec` (every frame decoded, so the message counts
-are those of valid messages, and the frames dropped are counted by reason), keeps the
-messages the report draws, and then builds arrays from them:
+and the one tlog reader, :class:`companion.tlogread.TlogDecoder` (every frame decoded, so
+the message counts are those of valid messages, and the frames dropped are counted by
+reason; the log split into sessions and each session's vehicle named by the rules the
+replay reads logs by too), keeps the messages the report draws, and then builds arrays from
+them, one handler per message type (:data:`_HANDLERS`):
 
 Vehicle
-    The ``(system, component)`` that sent the most LOCAL_POSITION_NED + GLOBAL_POSITION_INT
-    (else the most ATTITUDE, else the first autopilot HEARTBEAT). Only its messages give
-    the vehicle's state; the others are counted.
+    Each session's vehicle by :mod:`companion.tlogread`'s rule: the first flight controller
+    whose HEARTBEAT appears in the session (VehicleTracker's rule: not a GCS, a radio, a
+    camera or an onboard computer), its messages all through the session; in a session
+    with no such HEARTBEAT, the source of most of its positions. Only the vehicle's
+    messages give the vehicle's state; the others are counted. :attr:`FlightData.vehicle`
+    is the first session's that has one.
 
 Time
     Report time ``t`` (s) is the vehicle's ``time_boot_ms`` of its LOCAL_POSITION_NED,
     GLOBAL_POSITION_INT and ATTITUDE ("clock events"), unshifted, so the first session of a
-    simulated flight is in the scenario's own time. When the vehicle's clock goes back more
-    than :data:`REBOOT_BACKSTEP_S` (a reboot, or another session appended to the file) or
-    jumps forward far more than the recorder's clock did, a new segment starts where the
-    last one ended plus the recorder's gap, so ``t`` keeps increasing. Every other message
-    (wind, gains, setpoints, obstacles) takes the time of the last clock event before it
-    in the file plus the recorder's time since then. A log with no clock event at all uses
-    the recorder's clock from its first record.
+    simulated flight is in the scenario's own time. Each later session (the reader's rule:
+    a silence of the recorder's clock over :data:`~companion.tlogread.SESSION_GAP_S`, or a
+    reboot: the vehicle's position clock stepping back over
+    :data:`~companion.tlogread.REBOOT_STEP_MS`) is a new segment that starts where the last
+    one ended plus the recorder's gap, so ``t`` keeps increasing across them. Every other
+    message (wind, gains, setpoints, obstacles) takes the time of the last clock event
+    before it in the file plus the recorder's time since then. A log with no clock event at
+    all uses the recorder's clock from its first record.
 
 Position
     LOCAL_POSITION_NED when the vehicle sends it. GLOBAL_POSITION_INT (lat/lon not both 0)
@@ -84,6 +90,7 @@ from __future__ import annotations
 import math
 import os
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Final
@@ -91,24 +98,30 @@ from typing import Any, Final
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.errors import CompanionError
 from companion.geo import global_to_ned, ned_to_global
 from companion.io.tlog import LINK_SENT, TlogStats, iter_tlog
-from companion.link.codec import MavlinkCodec
 from companion.obstacles.mavlink import MavlinkObstacleConfig, MavlinkObstacleParser, VehiclePose
-from companion.obstacles.record import (
-    COUNT_NAME,
-    MISSION_PREFIX,
-    RECORDER_COMPONENT_ID,
-    ObstacleRecordReader,
-)
+from companion.obstacles.record import ObstacleRecordReader
 from companion.planner.types import ObstacleSet
+from companion.records import (
+    DIAGNOSTIC_NAMES,
+    MISSION_PREFIX,
+    OBSTACLE_COUNT_NAME,
+    RECORDER_COMPONENT_ID,
+)
+from companion.tlogread import (
+    NotATlogError,
+    SessionSpan,
+    Source,
+    TlogDecoder,
+    mavlink_text,
+    mission_name,
+    not_a_tlog,
+)
 
 __all__ = [
     "FILL_GAP_S",
-    "GAIN_NAMES",
     "MISSION_PREFIX",
-    "REBOOT_BACKSTEP_S",
     "RECORDER_COMPONENT_ID",
     "FlightData",
     "NotATlogError",
@@ -122,28 +135,10 @@ FloatArray = NDArray[np.float64]
 
 #: A GLOBAL_POSITION_INT sample is used when no LOCAL_POSITION_NED is this close in time, s.
 FILL_GAP_S: Final = 1.0
-#: The vehicle's clock stepping back more than this starts a new segment, s.
-REBOOT_BACKSTEP_S: Final = 1.0
-#: ... and so does a forward jump this much larger than the recorder's clock advanced, s.
-_FORWARD_JUMP_S: Final = 300.0
-#: The companion's planner state (NAMED_VALUE_FLOAT names, companion/service.py).
-GAIN_NAMES: Final = ("FPID_KA", "FPID_KB", "FPID_ZETA", "FPID_E", "FPID_DE", "FPID_EM")
 
 #: kept only from the recorder's component (the obstacle record, the mission)
 _RECORD_TYPES: Final = frozenset({"NAMED_VALUE_INT", "DEBUG_VECT", "STATUSTEXT"})
-
 _CLOCK_TYPES: Final = frozenset({"LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "ATTITUDE"})
-_KEPT_TYPES: Final = _CLOCK_TYPES | {
-    "HEARTBEAT",
-    "HOME_POSITION",
-    "GPS_GLOBAL_ORIGIN",
-    "WIND_COV",
-    "WIND",
-    "NAMED_VALUE_FLOAT",
-    "SET_POSITION_TARGET_LOCAL_NED",
-    "OBSTACLE_DISTANCE_3D",
-    "ADSB_VEHICLE",
-}
 #: Types that carry the vehicle's time_boot_ms when the vehicle, or the companion, sends them.
 _STAMPED_TYPES: Final = frozenset(
     {
@@ -153,16 +148,10 @@ _STAMPED_TYPES: Final = frozenset(
         "OBSTACLE_DISTANCE_3D",
     }
 )
-_MAV_AUTOPILOT_INVALID: Final = 8
-_MAV_TYPE_GCS: Final = 6
 # SET_POSITION_TARGET_LOCAL_NED type_mask: bits set = fields ignored
 _MASK_VEL: Final = 0b111 << 3
 _MASK_ACC: Final = 0b111 << 6
 _MASK_FORCE: Final = 1 << 9
-
-
-class NotATlogError(CompanionError):
-    """The file holds no MAVLink message that decodes: it is not a telemetry log."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -217,7 +206,8 @@ class FlightData:
     vehicle_type: int | None = None
     autopilot: int | None = None
     time_base: str = "none"  # "vehicle" | "recorder" | "none"
-    segments: int = 0
+    segments: int = 0  # sessions with the vehicle's clock in them (module notes, "Time")
+    sessions: int = 0  # the reader's sessions (companion.tlogread)
     # state, report time in s
     position: Series = field(default_factory=lambda: Series.empty(3))  # N, E, D (m)
     velocity: Series = field(default_factory=lambda: Series.empty(3))  # same times (m/s)
@@ -262,68 +252,45 @@ class _Kept:
     index: int  # record index in the file
     ts_us: int
     link: int
-    src: tuple[int, int]
+    src: Source
     name: str
     msg: Any
-
-
-def _vehicle_source(kept: list[_Kept]) -> tuple[int, int] | None:
-    pos: Counter[tuple[int, int]] = Counter()
-    att: Counter[tuple[int, int]] = Counter()
-    first_ap: tuple[int, int] | None = None
-    for k in kept:
-        if k.name in ("LOCAL_POSITION_NED", "GLOBAL_POSITION_INT"):
-            pos[k.src] += 1
-        elif k.name == "ATTITUDE":
-            att[k.src] += 1
-        elif (
-            k.name == "HEARTBEAT"
-            and first_ap is None
-            and int(k.msg.autopilot) != _MAV_AUTOPILOT_INVALID
-            and int(k.msg.type) != _MAV_TYPE_GCS
-        ):
-            first_ap = k.src
-    if pos:
-        return pos.most_common(1)[0][0]
-    if att:
-        return att.most_common(1)[0][0]
-    return first_ap
+    session: int  # index into the reader's sessions
+    own: bool = False  # from its session's vehicle (set once the sessions are known)
 
 
 class _Clock:
     """Report time of every kept message (see the module notes, "Time").
 
     Queries must come in file order (:meth:`seek` moves a cursor forward only), which is
-    how :func:`_build` visits the messages: a pass costs no search.
+    how :class:`_Builder` visits the messages: a pass costs no search.
     """
 
-    def __init__(self, kept: list[_Kept], vehicle: tuple[int, int] | None) -> None:
+    def __init__(self, kept: list[_Kept]) -> None:
         ev_idx: list[int] = []
         ev_ts: list[float] = []
         ev_t: list[float] = []
         ev_off: list[float] = []
         segments = 0
+        session = -1
         offset = 0.0
-        last_boot = last_ts = last_t = 0.0
+        last_ts = last_t = 0.0
         for k in kept:
-            if k.src != vehicle or k.name not in _CLOCK_TYPES:
+            if not k.own or k.name not in _CLOCK_TYPES:
                 continue
             boot = int(k.msg.time_boot_ms) / 1000.0
             ts = k.ts_us / 1e6
-            if segments == 0:
-                segments = 1
-            else:
-                d_wall = max(ts - last_ts, 0.0)
-                d_boot = boot - last_boot
-                if d_boot < -REBOOT_BACKSTEP_S or d_boot > d_wall + _FORWARD_JUMP_S:
-                    segments += 1
-                    offset = last_t + d_wall - boot
+            if k.session != session:
+                if segments:  # a later session: on from the last one, plus the recorder's gap
+                    offset = last_t + max(ts - last_ts, 0.0) - boot
+                segments += 1
+                session = k.session
             t = offset + boot
             ev_idx.append(k.index)
             ev_ts.append(ts)
             ev_t.append(t)
             ev_off.append(offset)
-            last_boot, last_ts, last_t = boot, ts, t
+            last_ts, last_t = ts, t
         self.segments = segments
         self._idx = ev_idx
         self._ts = ev_ts
@@ -369,28 +336,40 @@ class _Clock:
         t = self._off[j] + boot_ms / 1000.0
         return t if abs(t - guess) <= 1.0 else guess
 
+    def time(self, k: _Kept) -> float:
+        """The report time of ``k`` (after :meth:`seek`): its own if it is a clock event,
+        its stamp if it carries the vehicle's, else :meth:`at`."""
+        if k.own and k.name in _CLOCK_TYPES:
+            t = self.clock_time(k)
+            if t is not None:
+                return t
+        if k.name in _STAMPED_TYPES and (k.own or k.link == LINK_SENT):
+            return self.stamped(k, k.msg.time_boot_ms)
+        return self.at(k)
+
 
 def _finite(*xs: float) -> bool:
     return all(math.isfinite(x) for x in xs)
 
 
 def read_flight(path: str | os.PathLike[str]) -> FlightData:
-    """The time series of one tlog (module notes). Raises :class:`NotATlogError` when the
-    file holds no valid MAVLink message, ``OSError`` when it cannot be read."""
+    """The time series of one tlog (module notes). Raises
+    :class:`~companion.tlogread.NotATlogError` when the file holds no valid MAVLink
+    message, ``OSError`` when it cannot be read."""
     p = Path(path)
     if p.is_dir():
-        raise NotATlogError(f"{p}: is a folder, not a tlog")
+        raise NotATlogError(str(p), "it is a folder")
     data = FlightData(path=p)
-    codec = MavlinkCodec(system_id=250, component_id=250)
+    reader = TlogDecoder(SessionSpan)
     counts: Counter[str] = Counter()
     kept: list[_Kept] = []
     first_ts: int | None = None
     last_ts = 0
-    receive = codec.receive_frame
+    add = reader.add
     keep = _KEPT_TYPES
-    for index, rec in enumerate(iter_tlog(p, stats=data.tlog_stats)):
+    for rec in iter_tlog(p, stats=data.tlog_stats):
         ts = rec.timestamp_us
-        msg = receive(rec.frame)
+        msg = add(ts, rec.frame)
         if msg is None:
             continue
         if first_ts is None:
@@ -401,198 +380,270 @@ def read_flight(path: str | os.PathLike[str]) -> FlightData:
         if name in keep or (
             name in _RECORD_TYPES and msg.get_srcComponent() == RECORDER_COMPONENT_ID
         ):
-            kept.append(
-                _Kept(index, ts, ts & 3, (msg.get_srcSystem(), msg.get_srcComponent()), name, msg)
-            )
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
+            kept.append(_Kept(reader.index, ts, ts & 3, src, name, msg, len(reader.sessions) - 1))
+    stats = reader.finish(data.tlog_stats)
     data.records = data.tlog_stats.records
     data.messages = sum(counts.values())
     data.message_counts = dict(counts.most_common())
-    data.dropped = {k: v for k, v in codec.stats.as_dict().items() if k != "bytes_in" and v}
+    dropped = reader.codec.stats.as_dict()
+    data.dropped = {k: v for k, v in dropped.items() if k != "bytes_in" and v}
     data.dropped.pop("messages", None)
     data.dropped.pop("lost", None)  # sequence gaps: not drops of this file's bytes
     if not data.messages:
-        raise NotATlogError(
-            f"{p}: not a tlog (no valid MAVLink message in {data.records} records, "
-            f"{data.tlog_stats.garbage_bytes} bytes skipped)"
-        )
+        raise not_a_tlog(p, stats)
     data.first_unix_s = first_ts / 1e6 if first_ts is not None else None
     data.last_unix_s = last_ts / 1e6
-    vehicle = _vehicle_source(kept)
-    data.vehicle = vehicle
-    clock = _Clock(kept, vehicle)
+    _vehicles(data, reader.sessions, kept)
+    clock = _Clock(kept)
     data.time_base = clock.base
     data.segments = clock.segments
-    _build(data, kept, vehicle, clock)
+    _Builder(data, clock).run(kept)
     return data
 
 
-def _build(
-    data: FlightData, kept: list[_Kept], vehicle: tuple[int, int] | None, clock: _Clock
-) -> None:
-    lpn: list[tuple[float, int, float, float, float, float, float, float]] = []
-    gpi: list[tuple[float, int, float, float, float, float, float, float]] = []
-    att: list[tuple[float, float, float, float]] = []
-    wind: list[tuple[float, float, float, float]] = []
-    wind_kind: Counter[str] = Counter()
-    gains: dict[str, list[tuple[float, float]]] = {}
-    sp_v: list[tuple[float, float, float, float]] = []
-    sp_a: list[tuple[float, float, float, float]] = []
-    origin: tuple[float, float, float] | None = None
-    origin_kind: str | None = None
-    home_origin: tuple[float, float, float] | None = None
-    home_down_m = 0.0
-    parser = MavlinkObstacleParser(
-        config=MavlinkObstacleConfig(point_radius_m=1e-3, adsb_radius_by_emitter_m={"uav": 1.0})
-    )
-    tracks: dict[str, tuple[str, list[float], list[tuple[float, float, float]], float, float]] = {}
-    reports: Counter[str] = Counter()
-    pose_p: tuple[float, float, float] | None = None
-    pose_rpy = (0.0, 0.0, 0.0)
-    last_lpn_t = -math.inf
-    reader = ObstacleRecordReader()
-    snaps: list[tuple[float, ObstacleSet | None]] = []  # None: a daemon session starts
-    obn_t = 0.0
-    last_sent_t = -math.inf
+def _vehicles(data: FlightData, sessions: list[SessionSpan], kept: list[_Kept]) -> None:
+    """Each kept message's ``own`` (from its session's vehicle, module notes), and the
+    log's vehicle: the first session's that has one."""
+    vehicles = [s.presumed_vehicle for s in sessions]
     for k in kept:
+        k.own = k.src == vehicles[k.session]
+    data.sessions = len(sessions)
+    data.vehicle = next((v for v in vehicles if v is not None), None)
+    named = next((s for s in sessions if s.vehicle is not None), None)
+    if named is not None:
+        data.autopilot, data.vehicle_type = named.autopilot, named.vehicle_type
+
+
+#: an obstacle track being collected: its source type, times, centres, radius, half height
+_TrackRows = tuple[str, list[float], list[tuple[float, float, float]], float, float]
+_Row8 = tuple[float, int, float, float, float, float, float, float]
+
+
+class _Builder:
+    """One pass over the kept messages in file order, each message to the handler of its
+    type (:data:`_HANDLERS`), then :meth:`finish` makes the arrays (module notes)."""
+
+    def __init__(self, data: FlightData, clock: _Clock) -> None:
+        self.data = data
+        self.clock = clock
+        self.lpn: list[_Row8] = []
+        self.gpi: list[_Row8] = []
+        self.att: list[tuple[float, float, float, float]] = []
+        self.wind: list[tuple[float, float, float, float]] = []
+        self.wind_kind: Counter[str] = Counter()
+        self.gains: dict[str, list[tuple[float, float]]] = {}
+        self.sp_v: list[tuple[float, float, float, float]] = []
+        self.sp_a: list[tuple[float, float, float, float]] = []
+        self.origin: tuple[float, float, float] | None = None
+        self.origin_kind: str | None = None
+        self.home_origin: tuple[float, float, float] | None = None
+        self.home_down_m = 0.0
+        self.parser = MavlinkObstacleParser(
+            config=MavlinkObstacleConfig(point_radius_m=1e-3, adsb_radius_by_emitter_m={"uav": 1.0})
+        )
+        self.tracks: dict[str, _TrackRows] = {}
+        self.reports: Counter[str] = Counter()
+        self.pose_p: tuple[float, float, float] | None = None
+        self.pose_rpy = (0.0, 0.0, 0.0)
+        self.last_lpn_t = -math.inf
+        self.record = ObstacleRecordReader()
+        self.snaps: list[tuple[float, ObstacleSet | None]] = []  # None: a daemon session starts
+        self.obn_t = 0.0
+        self.last_sent_t = -math.inf
+
+    def run(self, kept: list[_Kept]) -> None:
+        clock = self.clock
+        handlers = _HANDLERS
+        for k in kept:
+            clock.seek(k)
+            t = clock.time(k)
+            if k.link == LINK_SENT and t > self.last_sent_t:
+                self.last_sent_t = t
+            handlers[k.name](self, k, t)
+        self.finish()
+
+    # ------------------------------------------------------------ the vehicle's state
+    def local_position(self, k: _Kept, t: float) -> None:
         m = k.msg
-        name = k.name
-        own = k.src == vehicle
-        if name == "HEARTBEAT":
-            if own and data.autopilot is None:
-                data.autopilot, data.vehicle_type = int(m.autopilot), int(m.type)
-            continue
-        clock.seek(k)
-        t = clock.clock_time(k) if own and name in _CLOCK_TYPES else None
-        if t is None:
-            if name in _STAMPED_TYPES and (own or k.link == LINK_SENT):
-                t = clock.stamped(k, m.time_boot_ms)
-            else:
-                t = clock.at(k)
-        if k.link == LINK_SENT:
-            last_sent_t = max(last_sent_t, t)
-        if name in _RECORD_TYPES:
-            if k.src[1] != RECORDER_COMPONENT_ID:
-                continue
-            if name == "STATUSTEXT":
-                text = _text(m.text)
-                if text.startswith(MISSION_PREFIX):
-                    if data.missions or snaps:
-                        snaps.append((t, None))
-                    data.missions.append(text[len(MISSION_PREFIX) :].strip())
-                    continue
-            elif name == "NAMED_VALUE_INT" and _text(m.name) == COUNT_NAME:
-                obn_t = t
-            snap = reader.feed(m)
-            if snap is not None:
-                snaps.append((obn_t, snap.obstacles))
-            continue
-        if name == "LOCAL_POSITION_NED":
-            if not own:
-                continue
-            x, y, z, vx, vy, vz = (float(m.x), float(m.y), float(m.z), m.vx, m.vy, m.vz)
-            if not _finite(x, y, z, vx, vy, vz) or t <= last_lpn_t:
-                continue  # a repeated stamp (demo's metrics skip it too)
-            last_lpn_t = t
-            lpn.append((t, k.index, x, y, z, float(vx), float(vy), float(vz)))
-            pose_p = (x, y, z)
-        elif name == "GLOBAL_POSITION_INT":
-            if not own or (int(m.lat) == 0 and int(m.lon) == 0):
-                continue
-            gpi.append(
-                (
-                    t,
-                    k.index,
-                    int(m.lat) / 1e7,
-                    int(m.lon) / 1e7,
-                    int(m.relative_alt) / 1000.0,
-                    int(m.vx) / 100.0,
-                    int(m.vy) / 100.0,
-                    int(m.vz) / 100.0,
-                )
+        if not k.own:
+            return
+        x, y, z, vx, vy, vz = (float(m.x), float(m.y), float(m.z), m.vx, m.vy, m.vz)
+        if not _finite(x, y, z, vx, vy, vz) or t <= self.last_lpn_t:
+            return  # a repeated stamp (demo's metrics skip it too)
+        self.last_lpn_t = t
+        self.lpn.append((t, k.index, x, y, z, float(vx), float(vy), float(vz)))
+        self.pose_p = (x, y, z)
+
+    def global_position(self, k: _Kept, t: float) -> None:
+        m = k.msg
+        if not k.own or (int(m.lat) == 0 and int(m.lon) == 0):
+            return
+        self.gpi.append(
+            (
+                t,
+                k.index,
+                int(m.lat) / 1e7,
+                int(m.lon) / 1e7,
+                int(m.relative_alt) / 1000.0,
+                int(m.vx) / 100.0,
+                int(m.vy) / 100.0,
+                int(m.vz) / 100.0,
             )
-        elif name == "ATTITUDE":
-            if own and _finite(m.roll, m.pitch, m.yaw):
-                att.append((t, float(m.roll), float(m.pitch), float(m.yaw)))
-                pose_rpy = (float(m.roll), float(m.pitch), float(m.yaw))
-        elif name == "GPS_GLOBAL_ORIGIN":
-            if own and origin_kind != "GPS_GLOBAL_ORIGIN":
-                origin = (int(m.latitude) / 1e7, int(m.longitude) / 1e7, int(m.altitude) / 1000.0)
-                origin_kind = "GPS_GLOBAL_ORIGIN"
-        elif name == "HOME_POSITION":
-            if not own:
-                continue
-            home = (int(m.latitude) / 1e7, int(m.longitude) / 1e7, int(m.altitude) / 1000.0)
-            hx, hy, hz = float(m.x), float(m.y), float(m.z)
-            if _finite(hx, hy, hz) and not (home[0] == 0.0 and home[1] == 0.0):
-                data.home_wgs84 = home
-                home_down_m = hz
-                home_origin = ned_to_global(-hx, -hy, -hz, *home)
-                if origin_kind is None:
-                    origin, origin_kind = home_origin, "HOME_POSITION"
-        elif name == "WIND_COV":
-            if own and _finite(m.wind_x, m.wind_y, m.wind_z):
-                wind.append((t, float(m.wind_x), float(m.wind_y), float(m.wind_z)))
-                wind_kind["WIND_COV"] += 1
-        elif name == "WIND":
-            if own and _finite(m.direction, m.speed, m.speed_z):
-                # ArduPilot: the direction the wind comes FROM (deg), as companion/link does
-                d = math.radians(float(m.direction))
-                s = float(m.speed)
-                wind.append((t, -s * math.cos(d), -s * math.sin(d), float(m.speed_z)))
-                wind_kind["WIND"] += 1
-        elif name == "NAMED_VALUE_FLOAT":
-            label = str(m.name).rstrip("\x00")
-            if label in GAIN_NAMES and math.isfinite(m.value):
-                gains.setdefault(label, []).append((t, float(m.value)))
-        elif name == "SET_POSITION_TARGET_LOCAL_NED":
-            data.setpoints += 1
-            if k.link == LINK_SENT:
-                data.companion_setpoints += 1
-                if data.first_companion_setpoint_record is None:
-                    data.first_companion_setpoint_record = k.index
-            mask = int(m.type_mask)
-            if not mask & _MASK_VEL and _finite(m.vx, m.vy, m.vz):
-                sp_v.append((t, float(m.vx), float(m.vy), float(m.vz)))
-            if not mask & (_MASK_ACC | _MASK_FORCE) and _finite(m.afx, m.afy, m.afz):
-                sp_a.append((t, float(m.afx), float(m.afy), float(m.afz)))
-        else:  # OBSTACLE_DISTANCE_3D, ADSB_VEHICLE
-            reports[name] += 1
-            pose = VehiclePose.from_euler(pose_p, *pose_rpy) if pose_p is not None else None
-            update = parser.parse(m, pose=pose, home_wgs84=home_origin)
-            if update is None:
-                continue
-            obs = update.obstacles
-            point = name == "OBSTACLE_DISTANCE_3D"
-            for i, oid in enumerate(obs.ids):
-                c = obs.center_ned_m[i]
-                r = 0.0 if point else float(obs.radius_m[i])
-                hh = float(obs.half_height_m[i])
-                tr = tracks.setdefault(oid, (name, [], [], r, hh))
-                tr[1].append(t)
-                tr[2].append((float(c[0]), float(c[1]), float(c[2])))
-    data.attitude = _series(att)
-    data.wind = _series(wind)
-    data.wind_message = wind_kind.most_common(1)[0][0] if wind_kind else None
-    data.gains = {n: _series(v) for n, v in gains.items() if v}
-    data.setpoint_velocity = _series(sp_v)
-    data.setpoint_accel = _series(sp_a)
-    _positions(data, lpn, gpi, origin, origin_kind, home_down_m)
-    data.obstacle_reports = dict(reports)
-    data.obstacle_tracks = [
-        _log_track(oid, src, ts, cs, r, hh, data) for oid, (src, ts, cs, r, hh) in tracks.items()
-    ]
-    reader.finish()
-    data.record_snapshots = len(reader.snapshots)
-    data.record_incomplete = reader.incomplete
-    if data.record_snapshots and data.has_position:
-        snaps.append((float(np.nextafter(last_sent_t, math.inf)), None))
-        data.record_tracks = record_tracks(snaps, data.position.t, data.position.values)
+        )
+
+    def attitude(self, k: _Kept, t: float) -> None:
+        m = k.msg
+        if k.own and _finite(m.roll, m.pitch, m.yaw):
+            rpy = (float(m.roll), float(m.pitch), float(m.yaw))
+            self.att.append((t, *rpy))
+            self.pose_rpy = rpy
+
+    def gps_global_origin(self, k: _Kept, _t: float) -> None:
+        m = k.msg
+        if k.own and self.origin_kind != "GPS_GLOBAL_ORIGIN":
+            self.origin = (int(m.latitude) / 1e7, int(m.longitude) / 1e7, int(m.altitude) / 1e3)
+            self.origin_kind = "GPS_GLOBAL_ORIGIN"
+
+    def home_position(self, k: _Kept, _t: float) -> None:
+        m = k.msg
+        if not k.own:
+            return
+        home = (int(m.latitude) / 1e7, int(m.longitude) / 1e7, int(m.altitude) / 1000.0)
+        hx, hy, hz = float(m.x), float(m.y), float(m.z)
+        if _finite(hx, hy, hz) and not (home[0] == 0.0 and home[1] == 0.0):
+            self.data.home_wgs84 = home
+            self.home_down_m = hz
+            self.home_origin = ned_to_global(-hx, -hy, -hz, *home)
+            if self.origin_kind is None:
+                self.origin, self.origin_kind = self.home_origin, "HOME_POSITION"
+
+    def wind_cov(self, k: _Kept, t: float) -> None:
+        m = k.msg
+        if k.own and _finite(m.wind_x, m.wind_y, m.wind_z):
+            self.wind.append((t, float(m.wind_x), float(m.wind_y), float(m.wind_z)))
+            self.wind_kind["WIND_COV"] += 1
+
+    def ardupilot_wind(self, k: _Kept, t: float) -> None:
+        m = k.msg
+        if k.own and _finite(m.direction, m.speed, m.speed_z):
+            # ArduPilot: the direction the wind comes FROM (deg), as companion/link does
+            d = math.radians(float(m.direction))
+            s = float(m.speed)
+            self.wind.append((t, -s * math.cos(d), -s * math.sin(d), float(m.speed_z)))
+            self.wind_kind["WIND"] += 1
+
+    # ------------------------------------------------------------ the companion's output
+    def named_value_float(self, k: _Kept, t: float) -> None:
+        m = k.msg
+        label = str(m.name).rstrip("\x00")
+        if label in DIAGNOSTIC_NAMES and math.isfinite(m.value):
+            self.gains.setdefault(label, []).append((t, float(m.value)))
+
+    def setpoint(self, k: _Kept, t: float) -> None:
+        m = k.msg
+        data = self.data
+        data.setpoints += 1
+        if k.link == LINK_SENT:
+            data.companion_setpoints += 1
+            if data.first_companion_setpoint_record is None:
+                data.first_companion_setpoint_record = k.index
+        mask = int(m.type_mask)
+        if not mask & _MASK_VEL and _finite(m.vx, m.vy, m.vz):
+            self.sp_v.append((t, float(m.vx), float(m.vy), float(m.vz)))
+        if not mask & (_MASK_ACC | _MASK_FORCE) and _finite(m.afx, m.afy, m.afz):
+            self.sp_a.append((t, float(m.afx), float(m.afy), float(m.afz)))
+
+    # ------------------------------------------------------------ obstacles
+    def obstacle(self, k: _Kept, t: float) -> None:
+        """OBSTACLE_DISTANCE_3D, ADSB_VEHICLE: through the daemon's parser (module notes)."""
+        name = k.name
+        self.reports[name] += 1
+        p = self.pose_p
+        pose = VehiclePose.from_euler(p, *self.pose_rpy) if p is not None else None
+        update = self.parser.parse(k.msg, pose=pose, home_wgs84=self.home_origin)
+        if update is None:
+            return
+        obs = update.obstacles
+        point = name == "OBSTACLE_DISTANCE_3D"
+        for i, oid in enumerate(obs.ids):
+            c = obs.center_ned_m[i]
+            r = 0.0 if point else float(obs.radius_m[i])
+            hh = float(obs.half_height_m[i])
+            tr = self.tracks.setdefault(oid, (name, [], [], r, hh))
+            tr[1].append(t)
+            tr[2].append((float(c[0]), float(c[1]), float(c[2])))
+
+    # ------------------------------------------------------------ the recorder's records
+    def record_status(self, k: _Kept, t: float) -> None:
+        """STATUSTEXT: the mission record (a daemon session starts), or an obstacle's id."""
+        name = mission_name(k.msg)
+        if name is None:
+            self._record(k.msg)
+            return
+        if self.data.missions or self.snaps:
+            self.snaps.append((t, None))
+        self.data.missions.append(name)
+
+    def record_count(self, k: _Kept, t: float) -> None:
+        """NAMED_VALUE_INT: the count that opens an obstacle snapshot."""
+        if mavlink_text(k.msg.name) == OBSTACLE_COUNT_NAME:
+            self.obn_t = t
+        self._record(k.msg)
+
+    def record_vector(self, k: _Kept, _t: float) -> None:
+        """DEBUG_VECT: an obstacle's centre, velocity or size."""
+        self._record(k.msg)
+
+    def _record(self, msg: Any) -> None:
+        snap = self.record.feed(msg)
+        if snap is not None:
+            self.snaps.append((self.obn_t, snap.obstacles))
+
+    # ------------------------------------------------------------ the arrays
+    def finish(self) -> None:
+        data = self.data
+        data.attitude = _series(self.att)
+        data.wind = _series(self.wind)
+        data.wind_message = self.wind_kind.most_common(1)[0][0] if self.wind_kind else None
+        data.gains = {n: _series(v) for n, v in self.gains.items() if v}
+        data.setpoint_velocity = _series(self.sp_v)
+        data.setpoint_accel = _series(self.sp_a)
+        _positions(data, self.lpn, self.gpi, self.origin, self.origin_kind, self.home_down_m)
+        data.obstacle_reports = dict(self.reports)
+        data.obstacle_tracks = [
+            _log_track(oid, src, ts, cs, r, hh, data)
+            for oid, (src, ts, cs, r, hh) in self.tracks.items()
+        ]
+        reader = self.record
+        reader.finish()
+        data.record_snapshots = len(reader.snapshots)
+        data.record_incomplete = reader.incomplete
+        if data.record_snapshots and data.has_position:
+            self.snaps.append((float(np.nextafter(self.last_sent_t, math.inf)), None))
+            data.record_tracks = record_tracks(self.snaps, data.position.t, data.position.values)
 
 
-def _text(value: object) -> str:
-    if isinstance(value, bytes):
-        value = value.decode("utf-8", "replace")
-    return str(value).split("\x00", 1)[0]
+#: The dispatch table: message type -> its handler. A type not in it is not kept.
+_HANDLERS: Final[dict[str, Callable[[_Builder, _Kept, float], None]]] = {
+    "LOCAL_POSITION_NED": _Builder.local_position,
+    "GLOBAL_POSITION_INT": _Builder.global_position,
+    "ATTITUDE": _Builder.attitude,
+    "GPS_GLOBAL_ORIGIN": _Builder.gps_global_origin,
+    "HOME_POSITION": _Builder.home_position,
+    "WIND_COV": _Builder.wind_cov,
+    "WIND": _Builder.ardupilot_wind,
+    "NAMED_VALUE_FLOAT": _Builder.named_value_float,
+    "SET_POSITION_TARGET_LOCAL_NED": _Builder.setpoint,
+    "OBSTACLE_DISTANCE_3D": _Builder.obstacle,
+    "ADSB_VEHICLE": _Builder.obstacle,
+    # the recorder's own (kept only from its component)
+    "STATUSTEXT": _Builder.record_status,
+    "NAMED_VALUE_INT": _Builder.record_count,
+    "DEBUG_VECT": _Builder.record_vector,
+}
+#: kept from any source
+_KEPT_TYPES: Final = frozenset(_HANDLERS) - _RECORD_TYPES
 
 
 def record_tracks(

@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
+from companion.planner.limits import GeofenceConfig
+from companion.records import DIAGNOSTIC_NAMES
 from companion.report.analysis import (
     ReportConfig,
     commanded_tilt_deg,
@@ -25,7 +27,7 @@ from companion.report.analysis import (
 from companion.report.data import FlightData, FloatArray, ObstacleTrack
 
 if TYPE_CHECKING:
-    from companion.planner.fuzzy import FuzzyConfig
+    from companion.fuzzy import FuzzyConfig
 
 __all__ = [
     "MAX_DISTANCE_PANELS",
@@ -84,7 +86,7 @@ def render_rule_surfaces(
     config: FuzzyConfig, out_dir: Path, dpi: float, source: str, nodes: int = 41
 ) -> FigureEntry:
     """Fig 2: the rule surfaces k_a, k_b and zeta over (e, de), from the compiled tables."""
-    from companion.planner.fuzzy import OUTPUT_NAMES, compile_fis  # noqa: PLC0415
+    from companion.fuzzy import OUTPUT_NAMES, compile_fis  # noqa: PLC0415
 
     fis = compile_fis(config)
     (e_lo, e_hi), (d_lo, d_hi) = config.inputs.e.universe, config.inputs.de.universe
@@ -117,76 +119,87 @@ def _closest_index(tr: ObstacleTrack) -> int:
     return int(np.argmin(d)) if d.size else 0
 
 
-def _fig_path(
-    data: FlightData,
-    cfg: ReportConfig,
-    tracks: list[ObstacleTrack],
-    out_dir: Path,
-    dpi: float,
-) -> str:
+@dataclass(frozen=True, slots=True)
+class _PathAxes:
+    """Fig 4's three views: 3-D (north, east, altitude), top (east-north), side (north-alt)."""
+
+    ax3: Any
+    top: Any
+    side: Any
+
+    def line(self, ned: FloatArray, **style: Any) -> None:
+        """The same NED polyline in the three views."""
+        n, e, alt = ned[:, 0], ned[:, 1], -ned[:, 2]
+        self.ax3.plot(n, e, alt, **style)
+        self.top.plot(e, n, **style)
+        self.side.plot(n, alt, **style)
+
+
+#: Fig 4's obstacle colours, in the order of the tracks (repeating)
+_OBSTACLE_COLORS: Final = ("tab:cyan", "tab:red", "tab:purple", "black", "tab:orange", "tab:brown")
+
+
+def _workspace_patch(ws: GeofenceConfig) -> Any:
+    """The workspace's circle for the top view (east-north)."""
     from matplotlib.patches import Circle  # noqa: PLC0415
 
-    p = data.position.values[_thin(data.position.count)]
-    n, e, alt = p[:, 0], p[:, 1], -p[:, 2]
-    nominal = nominal_path_points(cfg)
-    fig = _new_figure(16, 5.4, dpi)
-    ax3 = fig.add_subplot(1, 3, 1, projection="3d")
-    top = fig.add_subplot(1, 3, 2)
-    side = fig.add_subplot(1, 3, 3)
-    ax3.plot(n, e, alt, color=_PATH_COLOR, lw=1.2, label="quadrotor path")
-    top.plot(e, n, color=_PATH_COLOR, lw=1.2, label="quadrotor path")
-    side.plot(n, alt, color=_PATH_COLOR, lw=1.2, label="quadrotor path")
-    if nominal is not None:
-        nn, ne, na = nominal[:, 0], nominal[:, 1], -nominal[:, 2]
-        ax3.plot(nn, ne, na, color=_NOMINAL_COLOR, ls="--", lw=1.2, label="nominal path")
-        top.plot(ne, nn, color=_NOMINAL_COLOR, ls="--", lw=1.2, label="nominal path")
-        side.plot(nn, na, color=_NOMINAL_COLOR, ls="--", lw=1.2, label="nominal path")
-    ws = cfg.workspace
-    if ws is not None:
-        top.add_patch(
-            Circle(
-                (ws.center_ne_m[1], ws.center_ne_m[0]),
-                ws.radius_m,
-                fill=False,
-                ls=":",
-                color="grey",
-                label="workspace",
-            )
+    return Circle(
+        (ws.center_ne_m[1], ws.center_ne_m[0]),
+        ws.radius_m,
+        fill=False,
+        ls=":",
+        color="grey",
+        label="workspace",
+    )
+
+
+def _draw_obstacle(
+    axes: _PathAxes,
+    tr: ObstacleTrack,
+    c: str,
+    path: FloatArray,
+    nominal: FloatArray | None,
+) -> None:
+    """One obstacle at its closest approach, and its track when it moves."""
+    from matplotlib.patches import Circle  # noqa: PLC0415
+
+    ax3, top, side = axes.ax3, axes.top, axes.side
+    ct = tr.center_ned_m[_thin(tr.t.size)]
+    known = np.isfinite(tr.center_ned_m[:, 0])
+    seen = tr.center_ned_m[known]
+    moving = bool(np.ptp(seen, axis=0).max() > 0.05) if seen.shape[0] else False
+    j = _closest_index(tr)
+    cj = tr.center_ned_m[j]
+    if moving:
+        inside = _inside(ct, path, nominal)
+        ax3.plot(ct[inside, 0], ct[inside, 1], -ct[inside, 2], color=c, lw=0.8, alpha=0.7)
+        top.plot(ct[:, 1], ct[:, 0], color=c, lw=0.8, alpha=0.7)
+        side.plot(ct[:, 0], -ct[:, 2], color=c, lw=0.8, alpha=0.7)
+    label = f"{tr.id}{' (moving)' if moving else ''}"
+    ax3.scatter([cj[0]], [cj[1]], [-cj[2]], color=c, s=25, label=label)
+    if tr.half_height_m > 0:
+        ax3.plot(
+            [cj[0], cj[0]],
+            [cj[1], cj[1]],
+            [-cj[2] - tr.half_height_m, -cj[2] + tr.half_height_m],
+            color=c,
+            lw=2.5,
         )
-    colors = ("tab:cyan", "tab:red", "tab:purple", "black", "tab:orange", "tab:brown")
-    for i, tr in enumerate(tracks):
-        c = colors[i % len(colors)]
-        ct = tr.center_ned_m[_thin(tr.t.size)]
-        known = np.isfinite(tr.center_ned_m[:, 0])
-        seen = tr.center_ned_m[known]
-        moving = bool(np.ptp(seen, axis=0).max() > 0.05) if seen.shape[0] else False
-        j = _closest_index(tr)
-        cj = tr.center_ned_m[j]
-        if moving:
-            inside = _inside(ct, data.position.values, nominal)
-            ax3.plot(ct[inside, 0], ct[inside, 1], -ct[inside, 2], color=c, lw=0.8, alpha=0.7)
-            top.plot(ct[:, 1], ct[:, 0], color=c, lw=0.8, alpha=0.7)
-            side.plot(ct[:, 0], -ct[:, 2], color=c, lw=0.8, alpha=0.7)
-        label = f"{tr.id}{' (moving)' if moving else ''}"
-        ax3.scatter([cj[0]], [cj[1]], [-cj[2]], color=c, s=25, label=label)
-        if tr.half_height_m > 0:
-            ax3.plot(
-                [cj[0], cj[0]],
-                [cj[1], cj[1]],
-                [-cj[2] - tr.half_height_m, -cj[2] + tr.half_height_m],
-                color=c,
-                lw=2.5,
-            )
-        r = max(tr.radius_m, 0.2)
-        top.add_patch(Circle((cj[1], cj[0]), r, color=c, alpha=0.6))
-        hh = tr.half_height_m
-        side.add_patch(
-            _capsule_patch(cj[0], -cj[2], r, hh, c)
-            if hh > 0
-            else Circle((cj[0], -cj[2]), r, color=c, alpha=0.6)
-        )
-    # the view: what was flown and planned (movers may leave it: their tracks are clipped)
-    box = [data.position.values]
+    r = max(tr.radius_m, 0.2)
+    top.add_patch(Circle((cj[1], cj[0]), r, color=c, alpha=0.6))
+    hh = tr.half_height_m
+    side.add_patch(
+        _capsule_patch(cj[0], -cj[2], r, hh, c)
+        if hh > 0
+        else Circle((cj[0], -cj[2]), r, color=c, alpha=0.6)
+    )
+
+
+def _path_view(
+    path: FloatArray, nominal: FloatArray | None, ws: GeofenceConfig | None
+) -> FloatArray:
+    """The points the view must hold: what was flown and planned, and the workspace."""
+    box = [path]
     if nominal is not None:
         box.append(nominal)
     if ws is not None:
@@ -199,7 +212,13 @@ def _fig_path(
                 ]
             )
         )
-    lo, hi = _bounds(np.concatenate(box))
+    return np.concatenate(box)
+
+
+def _frame_path_axes(axes: _PathAxes, view: FloatArray) -> None:
+    """Fig 4's limits (the view's box), labels, titles, aspect and grids."""
+    ax3, top, side = axes.ax3, axes.top, axes.side
+    lo, hi = _bounds(view)
     ax3.set_xlim(lo[0], hi[0])
     ax3.set_ylim(lo[1], hi[1])
     ax3.set_zlim(-hi[2], -lo[2])
@@ -221,7 +240,35 @@ def _fig_path(
     side.set_title("side (north-altitude)")
     for ax in (top, side):
         ax.grid(visible=True, alpha=0.3)
-    handles, labels = ax3.get_legend_handles_labels()
+
+
+def _fig_path(
+    data: FlightData,
+    cfg: ReportConfig,
+    tracks: list[ObstacleTrack],
+    out_dir: Path,
+    dpi: float,
+) -> str:
+    p = data.position.values[_thin(data.position.count)]
+    nominal = nominal_path_points(cfg)
+    fig = _new_figure(16, 5.4, dpi)
+    axes = _PathAxes(
+        fig.add_subplot(1, 3, 1, projection="3d"),
+        fig.add_subplot(1, 3, 2),
+        fig.add_subplot(1, 3, 3),
+    )
+    axes.line(p, color=_PATH_COLOR, lw=1.2, label="quadrotor path")
+    if nominal is not None:
+        axes.line(nominal, color=_NOMINAL_COLOR, ls="--", lw=1.2, label="nominal path")
+    ws = cfg.workspace
+    if ws is not None:
+        axes.top.add_patch(_workspace_patch(ws))
+    for i, tr in enumerate(tracks):
+        c = _OBSTACLE_COLORS[i % len(_OBSTACLE_COLORS)]
+        _draw_obstacle(axes, tr, c, data.position.values, nominal)
+    # the view: what was flown and planned (movers may leave it: their tracks are clipped)
+    _frame_path_axes(axes, _path_view(data.position.values, nominal, ws))
+    handles, labels = axes.ax3.get_legend_handles_labels()
     fig.legend(handles[:10], labels[:10], loc="outside lower center", ncols=min(len(labels), 6))
     fig.suptitle("Fig 4. The flown path, the nominal path and the obstacles (closest approach)")
     return _save(fig, out_dir, "fig04_path.png")
@@ -360,44 +407,18 @@ def _closest(tracks: list[ObstacleTrack]) -> list[ObstacleTrack]:
     return sorted(tracks, key=key)[:MAX_DISTANCE_PANELS]
 
 
-def render_flight(
-    data: FlightData,
-    cfg: ReportConfig,
-    tracks: list[ObstacleTrack],
-    obstacle_source: str,
-    out_dir: Path,
-    dpi: float,
-) -> list[FigureEntry]:
-    """Every flight figure, drawn or skipped with the reason, in the paper's order."""
+#: Figs 6-8: (figure number, the companion's diagnostic, its label)
+_GAIN_FIGURES: Final = (
+    (6, DIAGNOSTIC_NAMES[0], "k_a"),
+    (7, DIAGNOSTIC_NAMES[1], "k_b"),
+    (8, DIAGNOSTIC_NAMES[2], "zeta"),
+)
+
+
+def _gain_figures(data: FlightData, out_dir: Path, dpi: float) -> list[FigureEntry]:
+    """Figs 6-8, the gains over time, each drawn or skipped with the reason."""
     out: list[FigureEntry] = []
-    no_pos = "no position data (LOCAL_POSITION_NED or GLOBAL_POSITION_INT) in the log"
-    title = "Fig 4. 3-D path, nominal path and obstacles (3-D, top, side)"
-    if data.has_position:
-        notes = []
-        if nominal_path_points(cfg) is None:
-            notes.append("no nominal path (no configuration for this log)")
-        if not tracks:
-            notes.append("no obstacles")
-        out.append(
-            FigureEntry(
-                "fig04",
-                title,
-                _fig_path(data, cfg, tracks, out_dir, dpi),
-                caption="; ".join(notes),
-            )
-        )
-    else:
-        out.append(FigureEntry("fig04", title, skipped=no_pos))
-    title = "Fig 5. Wind per axis over time"
-    if data.wind.count:
-        out.append(FigureEntry("fig05", title, _fig_wind(data, out_dir, dpi)))
-    else:
-        out.append(FigureEntry("fig05", title, skipped="no wind messages (WIND_COV, WIND)"))
-    for number, key, label in (
-        (6, "FPID_KA", "k_a"),
-        (7, "FPID_KB", "k_b"),
-        (8, "FPID_ZETA", "zeta"),
-    ):
+    for number, key, label in _GAIN_FIGURES:
         title = f"Fig {number}. {label} over time"
         if key in data.gains:
             out.append(
@@ -413,38 +434,92 @@ def render_flight(
                     skipped=f"no {key} values (NAMED_VALUE_FLOAT): not recorded by the companion",
                 )
             )
+    return out
+
+
+_NO_POSITION: Final = "no position data (LOCAL_POSITION_NED or GLOBAL_POSITION_INT) in the log"
+
+
+def _path_figure(
+    data: FlightData, cfg: ReportConfig, tracks: list[ObstacleTrack], out_dir: Path, dpi: float
+) -> FigureEntry:
+    """Fig 4, drawn or skipped with the reason."""
+    title = "Fig 4. 3-D path, nominal path and obstacles (3-D, top, side)"
+    if not data.has_position:
+        return FigureEntry("fig04", title, skipped=_NO_POSITION)
+    notes = []
+    if nominal_path_points(cfg) is None:
+        notes.append("no nominal path (no configuration for this log)")
+    if not tracks:
+        notes.append("no obstacles")
+    return FigureEntry(
+        "fig04",
+        title,
+        _fig_path(data, cfg, tracks, out_dir, dpi),
+        caption="; ".join(notes),
+    )
+
+
+def _wind_figure(data: FlightData, out_dir: Path, dpi: float) -> FigureEntry:
+    """Fig 5, drawn or skipped with the reason."""
+    title = "Fig 5. Wind per axis over time"
+    if not data.wind.count:
+        return FigureEntry("fig05", title, skipped="no wind messages (WIND_COV, WIND)")
+    return FigureEntry("fig05", title, _fig_wind(data, out_dir, dpi))
+
+
+def _distance_figure(
+    data: FlightData,
+    cfg: ReportConfig,
+    tracks: list[ObstacleTrack],
+    obstacle_source: str,
+    out_dir: Path,
+    dpi: float,
+) -> FigureEntry:
+    """Figs 9-12, drawn (the closest obstacles) or skipped with the reason."""
     title = "Figs 9-12. Distance to each obstacle over time"
     if not data.has_position:
-        out.append(FigureEntry("fig09_12", title, skipped=no_pos))
-    elif not tracks:
-        out.append(
-            FigureEntry(
-                "fig09_12",
-                title,
-                skipped="no obstacles: no obstacle record of the companion, none reported "
-                "in the log (OBSTACLE_DISTANCE_3D, ADSB_VEHICLE) and no --config scenario "
-                "with obstacles",
-            )
+        return FigureEntry("fig09_12", title, skipped=_NO_POSITION)
+    if not tracks:
+        return FigureEntry(
+            "fig09_12",
+            title,
+            skipped="no obstacles: no obstacle record of the companion, none reported "
+            "in the log (OBSTACLE_DISTANCE_3D, ADSB_VEHICLE) and no --config scenario "
+            "with obstacles",
         )
-    else:
-        shown = _closest(tracks)
-        caption = f"obstacles {obstacle_source}"
-        if len(shown) < len(tracks):
-            caption += f"; the {len(shown)} closest of {len(tracks)}"
-        out.append(
-            FigureEntry(
-                "fig09_12",
-                title,
-                _fig_distances(data, shown, cfg.vehicle_radius_m, out_dir, dpi),
-                caption=caption,
-            )
-        )
+    shown = _closest(tracks)
+    caption = f"obstacles {obstacle_source}"
+    if len(shown) < len(tracks):
+        caption += f"; the {len(shown)} closest of {len(tracks)}"
+    return FigureEntry(
+        "fig09_12",
+        title,
+        _fig_distances(data, shown, cfg.vehicle_radius_m, out_dir, dpi),
+        caption=caption,
+    )
+
+
+def _limits_figure(data: FlightData, cfg: ReportConfig, out_dir: Path, dpi: float) -> FigureEntry:
+    """The limits figure, drawn or skipped with the reason."""
     title = "Speed, lateral acceleration and tilt against their limits"
-    if data.has_position:
-        caption = "" if cfg.limits is not None else "no limits (no configuration loaded)"
-        out.append(
-            FigureEntry("limits", title, _fig_limits(data, cfg, out_dir, dpi), caption=caption)
-        )
-    else:
-        out.append(FigureEntry("limits", title, skipped=no_pos))
+    if not data.has_position:
+        return FigureEntry("limits", title, skipped=_NO_POSITION)
+    caption = "" if cfg.limits is not None else "no limits (no configuration loaded)"
+    return FigureEntry("limits", title, _fig_limits(data, cfg, out_dir, dpi), caption=caption)
+
+
+def render_flight(
+    data: FlightData,
+    cfg: ReportConfig,
+    tracks: list[ObstacleTrack],
+    obstacle_source: str,
+    out_dir: Path,
+    dpi: float,
+) -> list[FigureEntry]:
+    """Every flight figure, drawn or skipped with the reason, in the paper's order."""
+    out = [_path_figure(data, cfg, tracks, out_dir, dpi), _wind_figure(data, out_dir, dpi)]
+    out.extend(_gain_figures(data, out_dir, dpi))
+    out.append(_distance_figure(data, cfg, tracks, obstacle_source, out_dir, dpi))
+    out.append(_limits_figure(data, cfg, out_dir, dpi))
     return out

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from companion.planner.limits import LimitsConfig
 from companion.report.analysis import ReportConfig, WindowStats
 from companion.report.data import FlightData
 from companion.report.figures import FigureEntry
@@ -68,48 +69,61 @@ def _utc(unix_s: float | None) -> str:
     return dt.datetime.fromtimestamp(unix_s, tz=dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
 
 
-def _summary_rows(page: ReportPage) -> list[tuple[str, list[str]]]:
-    data, cfg, wins = page.data, page.config, page.windows
-    assert data is not None
-    lim = cfg.limits if cfg is not None else None
-    rows: list[tuple[str, list[str]]] = []
+_Rows = list[tuple[str, list[str]]]
 
-    def row(label: str, values: list[str]) -> None:
-        rows.append((label, values))
 
-    row("position samples", [str(w.samples) for w in wins])
-    row("time span (s)", [f"{_num(w.t_first_s, 2)} – {_num(w.t_last_s, 2)}" for w in wins])
-    row("duration (s)", [_num(w.duration_s, 2) for w in wins])
-    row("distance flown (m)", [_num(w.distance_flown_m, 2) for w in wins])
-    row("max speed, 3-D (m/s)", [_num(w.max_speed_mps, 3) for w in wins])
+def _flight_rows(wins: list[WindowStats], lim: LimitsConfig | None) -> _Rows:
+    """The summary's rows of what was flown, against the limits where there are some."""
     h_lim = lim.max_speed_horizontal_mps if lim else None
-    row(
-        "max horizontal speed / limit (m/s)", [_vs(w.max_horizontal_speed_mps, h_lim) for w in wins]
-    )
     up = lim.max_speed_up_mps if lim else None
     down = lim.max_speed_down_mps if lim else None
-    row("max climb rate / limit (m/s)", [_vs(w.max_climb_mps, up) for w in wins])
-    row("max descent rate / limit (m/s)", [_vs(w.max_descent_mps, down) for w in wins])
     a_lim = lim.max_accel_lateral_mps2 if lim else None
-    row(
-        "max lateral acceleration, flown / limit (m/s²)",
-        [_vs(w.max_lateral_accel_mps2, a_lim) for w in wins],
-    )
     t_lim = lim.max_tilt_deg if lim else None
-    row("max tilt, flown / limit (deg)", [_vs(w.max_tilt_deg, t_lim, 1) for w in wins])
-    if any(w.commanded for w in wins):
-        row(
+    return [
+        ("position samples", [str(w.samples) for w in wins]),
+        ("time span (s)", [f"{_num(w.t_first_s, 2)} – {_num(w.t_last_s, 2)}" for w in wins]),
+        ("duration (s)", [_num(w.duration_s, 2) for w in wins]),
+        ("distance flown (m)", [_num(w.distance_flown_m, 2) for w in wins]),
+        ("max speed, 3-D (m/s)", [_num(w.max_speed_mps, 3) for w in wins]),
+        (
+            "max horizontal speed / limit (m/s)",
+            [_vs(w.max_horizontal_speed_mps, h_lim) for w in wins],
+        ),
+        ("max climb rate / limit (m/s)", [_vs(w.max_climb_mps, up) for w in wins]),
+        ("max descent rate / limit (m/s)", [_vs(w.max_descent_mps, down) for w in wins]),
+        (
+            "max lateral acceleration, flown / limit (m/s²)",
+            [_vs(w.max_lateral_accel_mps2, a_lim) for w in wins],
+        ),
+        ("max tilt, flown / limit (deg)", [_vs(w.max_tilt_deg, t_lim, 1) for w in wins]),
+    ]
+
+
+def _commanded_rows(wins: list[WindowStats], lim: LimitsConfig | None) -> _Rows:
+    """The summary's rows of what was commanded (none when no window has setpoints)."""
+    if not any(w.commanded for w in wins):
+        return []
+    h_lim = lim.max_speed_horizontal_mps if lim else None
+    a_lim = lim.max_accel_lateral_mps2 if lim else None
+    t_lim = lim.max_tilt_deg if lim else None
+    return [
+        (
             "max commanded horizontal speed / limit (m/s)",
             [_vs(w.commanded.get("max_horizontal_speed_mps", math.nan), h_lim) for w in wins],
-        )
-        row(
+        ),
+        (
             "max commanded lateral acceleration / limit (m/s²)",
             [_vs(w.commanded.get("max_lateral_accel_mps2", math.nan), a_lim) for w in wins],
-        )
-        row(
+        ),
+        (
             "max commanded tilt / limit (deg)",
             [_vs(w.commanded.get("max_tilt_deg", math.nan), t_lim, 1) for w in wins],
-        )
+        ),
+    ]
+
+
+def _clearance_rows(wins: list[WindowStats]) -> _Rows:
+    """The summary's clearance rows: all obstacles, then each, the closest first."""
     ids: list[str] = []
     for w in wins:
         ids.extend(i for i in w.min_clearance_by_obstacle_m if i not in ids)
@@ -121,25 +135,46 @@ def _summary_rows(page: ReportPage) -> list[tuple[str, list[str]]]:
         return math.inf
 
     ids.sort(key=closest)
-    if ids:
-        row("min clearance, all obstacles (m)", [_num(w.min_clearance_m, 3) for w in wins])
-        for oid in ids:
-            row(
-                f"min clearance to {oid} (m)",
-                [_num(w.min_clearance_by_obstacle_m.get(oid, math.nan), 3) for w in wins],
-            )
-    for label in ("k_a", "k_b", "zeta"):
-        if any(label in w.gains for w in wins):
-            row(
-                f"{label} range",
-                [
-                    f"{_num(w.gains[label][0], 3)} – {_num(w.gains[label][1], 3)}"
-                    if label in w.gains
-                    else "–"
-                    for w in wins
-                ],
-            )
+    if not ids:
+        return []
+    rows: _Rows = [("min clearance, all obstacles (m)", [_num(w.min_clearance_m, 3) for w in wins])]
+    rows.extend(
+        (
+            f"min clearance to {oid} (m)",
+            [_num(w.min_clearance_by_obstacle_m.get(oid, math.nan), 3) for w in wins],
+        )
+        for oid in ids
+    )
     return rows
+
+
+def _gain_rows(wins: list[WindowStats]) -> _Rows:
+    """The summary's rows of the planner's gains, for those recorded in some window."""
+    return [
+        (
+            f"{label} range",
+            [
+                f"{_num(w.gains[label][0], 3)} – {_num(w.gains[label][1], 3)}"
+                if label in w.gains
+                else "–"
+                for w in wins
+            ],
+        )
+        for label in ("k_a", "k_b", "zeta")
+        if any(label in w.gains for w in wins)
+    ]
+
+
+def _summary_rows(page: ReportPage) -> _Rows:
+    data, cfg, wins = page.data, page.config, page.windows
+    assert data is not None
+    lim = cfg.limits if cfg is not None else None
+    return [
+        *_flight_rows(wins, lim),
+        *_commanded_rows(wins, lim),
+        *_clearance_rows(wins),
+        *_gain_rows(wins),
+    ]
 
 
 def _log_rows(page: ReportPage) -> list[tuple[str, str]]:
@@ -228,9 +263,9 @@ OBSTACLE_NOTES = {
 }
 
 
-def write_index(page: ReportPage, out_dir: Path) -> Path:
-    """Write ``out_dir/index.html`` and return its path."""
-    parts: list[str] = [
+def _head_html(page: ReportPage) -> list[str]:
+    """The page's head, its title and its notes."""
+    parts = [
         "<!DOCTYPE html>",
         '<html lang="en"><head><meta charset="utf-8">',
         f"<title>{_e(page.title)}</title><style>{_STYLE}</style></head><body>",
@@ -240,37 +275,55 @@ def write_index(page: ReportPage, out_dir: Path) -> Path:
         parts.append("<ul class='note'>")
         parts.extend(f"<li>{_e(n)}</li>" for n in page.notes)
         parts.append("</ul>")
-    if page.data is not None:
-        parts.append("<h2>Log</h2><table>")
-        parts.extend(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in _log_rows(page))
-        parts.append("</table>")
-        parts.append("<h2>Summary</h2>")
-        if page.windows:
-            parts.append("<table><tr><th></th>")
-            parts.extend(f"<th>{_e(w.name)}</th>" for w in page.windows)
-            parts.append("</tr>")
-            for label, values in _summary_rows(page):
-                cells = "".join(f"<td class='num'>{_e(v)}</td>" for v in values)
-                parts.append(f"<tr><th>{_e(label)}</th>{cells}</tr>")
-            parts.append("</table>")
-            r = page.config.vehicle_radius_m if page.config else 0.0
-            parts.append(
-                f"<p class='note'>Clearance: distance from the vehicle's centre to the "
-                f"obstacle's surface minus the vehicle's radius ({r:.2f} m). Lateral "
-                "acceleration as flown: finite difference of the reported velocity between "
-                "consecutive position samples (noisy). 'companion in control': position samples "
-                "recorded after the companion's first setpoint.</p>"
-            )
-            note = OBSTACLE_NOTES.get(page.obstacle_kind)
-            if note:
-                parts.append(f"<p class='note' id='obstacle-source'>{_e(note)}</p>")
-        else:
-            parts.append(
-                "<p class='skipped'>No position data (LOCAL_POSITION_NED or "
-                "GLOBAL_POSITION_INT) in this log: no flight summary.</p>"
-            )
-    drawn = [f for f in page.figures if f.file]
-    skipped = [f for f in page.figures if not f.file]
+    return parts
+
+
+def _summary_html(page: ReportPage) -> list[str]:
+    """The summary table with its notes (the page has windows)."""
+    parts = ["<table><tr><th></th>"]
+    parts.extend(f"<th>{_e(w.name)}</th>" for w in page.windows)
+    parts.append("</tr>")
+    for label, values in _summary_rows(page):
+        cells = "".join(f"<td class='num'>{_e(v)}</td>" for v in values)
+        parts.append(f"<tr><th>{_e(label)}</th>{cells}</tr>")
+    parts.append("</table>")
+    r = page.config.vehicle_radius_m if page.config else 0.0
+    parts.append(
+        f"<p class='note'>Clearance: distance from the vehicle's centre to the "
+        f"obstacle's surface minus the vehicle's radius ({r:.2f} m). Lateral "
+        "acceleration as flown: finite difference of the reported velocity between "
+        "consecutive position samples (noisy). 'companion in control': position samples "
+        "recorded after the companion's first setpoint.</p>"
+    )
+    note = OBSTACLE_NOTES.get(page.obstacle_kind)
+    if note:
+        parts.append(f"<p class='note' id='obstacle-source'>{_e(note)}</p>")
+    return parts
+
+
+def _log_html(page: ReportPage) -> list[str]:
+    """The log's facts and the flight summary (none without a log)."""
+    if page.data is None:
+        return []
+    parts = ["<h2>Log</h2><table>"]
+    parts.extend(f"<tr><th>{_e(k)}</th><td>{_e(v)}</td></tr>" for k, v in _log_rows(page))
+    parts.append("</table>")
+    parts.append("<h2>Summary</h2>")
+    if page.windows:
+        parts.extend(_summary_html(page))
+    else:
+        parts.append(
+            "<p class='skipped'>No position data (LOCAL_POSITION_NED or "
+            "GLOBAL_POSITION_INT) in this log: no flight summary.</p>"
+        )
+    return parts
+
+
+def _figures_html(figures: list[FigureEntry]) -> list[str]:
+    """The figures skipped (with the reasons), then those drawn."""
+    parts: list[str] = []
+    drawn = [f for f in figures if f.file]
+    skipped = [f for f in figures if not f.file]
     if skipped:
         parts.append("<h2>Figures skipped</h2><ul class='skipped'>")
         parts.extend(
@@ -287,14 +340,31 @@ def write_index(page: ReportPage, out_dir: Path) -> Path:
         parts.append(
             f"<p><a href='{_e(f.file)}'><img src='{_e(f.file)}' alt='{_e(f.title)}'></a></p>"
         )
-    if page.data is not None and page.data.message_counts:
-        parts.append("<h2>Messages by type</h2><table><tr><th>type</th><th>count</th></tr>")
-        parts.extend(
-            f"<tr><td>{_e(k)}</td><td class='num'>{v:,}</td></tr>"
-            for k, v in page.data.message_counts.items()
-        )
-        parts.append("</table>")
-    parts.append("</body></html>")
+    return parts
+
+
+def _message_counts_html(data: FlightData | None) -> list[str]:
+    """The log's messages by type (none without a log or messages)."""
+    if data is None or not data.message_counts:
+        return []
+    parts = ["<h2>Messages by type</h2><table><tr><th>type</th><th>count</th></tr>"]
+    parts.extend(
+        f"<tr><td>{_e(k)}</td><td class='num'>{v:,}</td></tr>"
+        for k, v in data.message_counts.items()
+    )
+    parts.append("</table>")
+    return parts
+
+
+def write_index(page: ReportPage, out_dir: Path) -> Path:
+    """Write ``out_dir/index.html`` and return its path."""
+    parts = [
+        *_head_html(page),
+        *_log_html(page),
+        *_figures_html(page.figures),
+        *_message_counts_html(page.data),
+        "</body></html>",
+    ]
     path = out_dir / "index.html"
     path.write_text("\n".join(parts) + "\n", encoding="utf-8")
     return path

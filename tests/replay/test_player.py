@@ -14,9 +14,9 @@ import pytest
 
 from companion.cli import main
 from companion.io.tlog import TlogWriter, iter_tlog
-from companion.replay.bench import bench_replay
 from companion.replay.files import read_timeline
 from companion.replay.player import play, playback_frames
+from fpid_harness.replay_bench import bench_replay
 
 TLOGS = Path(__file__).resolve().parents[1] / "data" / "tlogs"
 MIXED = TLOGS / "ardupilot_copter_sitl_mixed_v1_v2.tlog"

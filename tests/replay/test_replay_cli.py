@@ -20,11 +20,12 @@ import pytest
 from companion.cli import main
 from companion.io.tlog import TlogWriter, iter_tlog
 from companion.link.codec import MavlinkCodec
+from companion.planner.build import build_planner
+from companion.replay.cli import choose_mission
 from companion.replay.files import read_timeline
 from companion.replay.openloop import ReplaySetup, run_open_loop
-from companion.scenario.models import load_scenario
 from companion.settings import load_companion_config
-from companion.sim.runner import build_planner
+from sim_bridge.scenario import load_scenario
 
 TLOGS = Path(__file__).resolve().parents[1] / "data" / "tlogs"
 ROOT = Path(__file__).resolve().parents[2]
@@ -117,6 +118,80 @@ def test_other_config_reports_per_axis_differences(
     assert s["max_abs_diff_mps"] == max(vmax) > 0.01
     assert all(0.0 <= r <= m for r, m in zip(vrms, vmax, strict=True))
     assert all(math.isfinite(x) for x in vmax)
+
+
+def test_without_config_the_mission_the_log_names_is_replayed(
+    crossing_flight: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """No --config: the crossing mission the log names (not the default's paper), with the
+    default configuration's other settings, and a note that says so."""
+    default_cfg = load_companion_config(None, environ={})
+    assert load_scenario(default_cfg.mission.scenario).name != "crossing"
+    out = tmp_path / "no_config"
+    argv = ["replay", str(crossing_flight / "flight.tlog"), "--out", str(out), "--json"]
+    assert main(argv) == 0
+    captured = capsys.readouterr()
+    assert captured.out.count("\n") == 1  # one JSON object: the note is on stderr
+    s = json.loads(captured.out)
+    assert s["mission"] == "crossing"
+    assert s["log_missions"] == ["crossing"]
+    assert "mission record" in s["mission_source"]
+    assert "note" in captured.err
+    assert "mission 'crossing'" in captured.err
+    assert "warning" not in captured.err
+    assert not [w for w in s["warnings"] if "mission" in w]
+    # the flight's own mission and the default settings it flew with: the recorded
+    # setpoints come back bit for bit (with the paper mission none did)
+    assert s["compared_setpoints"] == s["recorded_setpoints"] > 100
+    assert s["exact_setpoints"] == s["compared_setpoints"]
+    assert json.loads((out / "replay.json").read_text())["mission"] == "crossing"
+
+
+def test_config_with_another_mission_warns_on_stderr_and_in_replay_json(
+    crossing_flight: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = tmp_path / "paper.toml"
+    cfg.write_text(
+        "\n".join(
+            'scenario = "paper"' if line.startswith("scenario =") else line
+            for line in (crossing_flight / "companion.toml").read_text().splitlines()
+        )
+    )
+    out = tmp_path / "paper"
+    argv = ["replay", str(crossing_flight / "flight.tlog"), "--config", str(cfg)]
+    assert main([*argv, "--out", str(out), "--json"]) == 0
+    captured = capsys.readouterr()
+    s = json.loads(captured.out)
+    assert s["mission"] == "paper"
+    assert s["mission_source"] == "--config"
+    (warning,) = [w for w in s["warnings"] if "mission" in w]
+    assert "'crossing'" in warning
+    assert "'paper'" in warning
+    assert f"warning: {warning}" in captured.err
+    assert "note" not in captured.err
+    assert json.loads((out / "replay.json").read_text())["warnings"] == s["warnings"]
+    assert s["exact_setpoints"] < s["compared_setpoints"]  # another mission's plans
+
+
+def test_mission_choice_when_the_log_names_none_one_unknown_or_several() -> None:
+    default = load_companion_config(None, environ={})
+    paper = load_scenario(default.mission.scenario).name
+    none = choose_mission(default, explicit=False, log_missions=[])
+    assert (none.mission.name, none.notes, none.warnings) == (paper, [], [])
+    assert none.source == "the default configuration"
+    unknown = choose_mission(default, explicit=False, log_missions=["no_such_mission"])
+    assert unknown.mission.name == paper
+    (warning,) = unknown.warnings
+    assert "'no_such_mission'" in warning
+    assert "does not resolve" in warning
+    several = choose_mission(default, explicit=False, log_missions=["crossing", "trap"] * 2)
+    assert several.mission.name == "crossing"
+    assert several.config.mission.scenario.endswith("crossing.toml")
+    assert several.config.link == default.link  # the default's other settings
+    (warning,) = several.warnings
+    assert "'crossing', 'trap'" in warning
+    same = choose_mission(default, explicit=True, log_missions=[paper])
+    assert (same.mission.name, same.notes, same.warnings) == (paper, [], [])
 
 
 def test_replay_tlog_is_a_standard_tlog(

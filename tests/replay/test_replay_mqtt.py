@@ -136,10 +136,10 @@ def test_damaged_feed_records_are_counted_and_replay_goes_on(
                 return None
             if n == 30 and "bytes" not in done:
                 done.add("bytes")
-                data = bytearray(m.payload[: m.payload_length])
-                data[20] ^= 0x55
-                head = bytes((m.payload_type & 0xFF, m.payload_type >> 8, 0, 0, len(data)))
-                return enc.frame(m, (head + bytes(data)).rstrip(b"\x00"))
+                changed = bytearray(m.payload[: m.payload_length])
+                changed[20] ^= 0x55
+                head = bytes((m.payload_type & 0xFF, m.payload_type >> 8, 0, 0, len(changed)))
+                return enc.frame(m, (head + bytes(changed)).rstrip(b"\x00"))
         return frame
 
     damaged = tmp_path / "damaged.tlog"
@@ -220,7 +220,7 @@ async def test_broker_outage_flight_replays_exactly_but_at_its_time_boundaries(
     apart by the record times)."""
     import asyncio
 
-    from companion.demo import free_udp_port
+    from fpid_harness.demo import free_udp_port
     from tests.e2e.harness import (
         reaped,
         running_service,

@@ -10,13 +10,17 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion import tlogread
 from companion.io.tlog import TlogStats, TlogWriter, iter_tlog
+from companion.planner.build import build_planner
+from companion.replay import files as replay_files
 from companion.replay.files import NotATlogError, read_timeline
 from companion.replay.openloop import ReplaySetup, run_open_loop
 from companion.replay.timeline import Timeline, build_timeline
-from companion.scenario.models import load_scenario
+from companion.report import data as report_data
+from companion.report.data import read_flight
 from companion.settings import load_companion_config
-from companion.sim.runner import build_planner
+from sim_bridge.scenario import load_scenario
 
 TLOGS = Path(__file__).resolve().parents[1] / "data" / "tlogs"
 
@@ -100,6 +104,36 @@ def test_sessions_split_at_the_gap_and_at_a_reboot(timelines: dict[str, Timeline
     # 2833 in the file; the one that shows the reboot opens session 2 before the rebooted
     # vehicle's first HEARTBEAT, so (as in the daemon) it is nobody's position
     assert sum(s.global_positions for s in real.sessions) == 2832
+
+
+def test_the_report_reads_the_same_messages_sessions_and_vehicle(
+    timelines: dict[str, Timeline],
+) -> None:
+    """One reader (companion.tlogread): on every real log the report sees the replay's
+    messages, sessions and vehicle."""
+    for name, tl in timelines.items():
+        data = read_flight(TLOGS / name)
+        assert data.messages == tl.stats.messages
+        assert data.dropped == tl.stats.rejected_by_reason
+        assert data.sessions == len(tl.sessions)
+        assert data.vehicle == next(s.vehicle for s in tl.sessions if s.vehicle is not None)
+        assert (data.autopilot, data.vehicle_type) == (
+            tl.sessions[0].autopilot,
+            tl.sessions[0].vehicle_type,
+        )
+
+
+def test_one_not_a_tlog_error_for_the_replay_and_the_report(tmp_path: Path) -> None:
+    assert NotATlogError is tlogread.NotATlogError
+    assert replay_files.NotATlogError is report_data.NotATlogError is NotATlogError
+    p = tmp_path / "notes.tlog"
+    p.write_text("not a telemetry log\n" * 100)
+    with pytest.raises(NotATlogError, match="text file") as from_replay:
+        read_timeline(p)
+    with pytest.raises(NotATlogError, match="text file") as from_report:
+        read_flight(p)
+    assert str(from_replay.value) == str(from_report.value)
+    assert from_report.value.path == str(p)
 
 
 def _write(path: Path, records: list[tuple[int, bytes]]) -> Path:

@@ -15,12 +15,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion import service
+from companion import records
+from companion.core import CompanionCore
 from companion.io.tlog import LINK_SENT, TlogWriter, iter_tlog
 from companion.link.codec import MavlinkCodec, build_message
+from companion.mission.models import CircularMotion
+from companion.mission.world import World
 from companion.obstacles.record import ObstacleRecorder
 from companion.planner.types import ObstacleSet
-from companion.report import data as report_data
 from companion.report.analysis import (
     load_report_config,
     nominal_path_points,
@@ -30,16 +32,22 @@ from companion.report.analysis import (
 )
 from companion.report.cli import make_report
 from companion.report.data import read_flight, record_tracks
-from companion.scenario.models import load_scenario
-from companion.scenario.world import World
+from companion.settings import CompanionConfig
+from companion.tlogread import mission_name
+from sim_bridge.scenario import load_scenario
 
 DPI = 40
 CROSSING = load_scenario("crossing")
 
 
-def test_the_record_constants_are_the_daemons() -> None:
-    assert report_data.RECORDER_COMPONENT_ID == service.RECORDER_COMPONENT_ID
-    assert report_data.MISSION_PREFIX == service.MISSION_PREFIX
+def test_the_mission_the_daemon_records_is_the_mission_the_readers_find() -> None:
+    """The daemon's core writes the mission record; the one tlog reader (the report's and
+    the replay's) reads the same name back from the recorder's component."""
+    core = CompanionCore(CompanionConfig(), CROSSING.mission())
+    msg = MavlinkCodec(system_id=255, component_id=190).receive_frame(core.mission_record())
+    assert msg is not None
+    assert msg.get_srcComponent() == records.RECORDER_COMPONENT_ID
+    assert mission_name(msg) == "crossing"
 
 
 def _assert_crossing_config(cfg) -> None:
@@ -131,7 +139,7 @@ def test_without_the_record_the_log_reports_and_the_default_config_are_used(
     with TlogWriter(path=log) as w:
         for rec in iter_tlog(crossing_flight / "flight.tlog"):
             msg = codec.receive_frame(rec.frame)
-            if msg is not None and msg.get_srcComponent() == service.RECORDER_COMPONENT_ID:
+            if msg is not None and msg.get_srcComponent() == records.RECORDER_COMPONENT_ID:
                 continue
             w.write(rec.timestamp_us & ~3, rec.frame, link=rec.timestamp_us & 3)
             kept += 1
@@ -184,7 +192,9 @@ def test_mqtt_flight_without_config_has_the_scenarios_obstacles(
     want = metrics["min_clearance_by_obstacle_m"]
     control = summarize(data, cfg, tracks)[1]
     assert control.name == "companion in control"
-    sel = data.position_record > data.first_companion_setpoint_record
+    first = data.first_companion_setpoint_record
+    assert first is not None
+    sel = data.position_record > first
     t = data.position.t[sel]
     world = World(CROSSING.obstacles, CROSSING.workspace)
     true_c = np.zeros((len(truth_ids), t.size, 3))
@@ -201,7 +211,12 @@ def test_mqtt_flight_without_config_has_the_scenarios_obstacles(
         # and the record is close to the truth at all: its centres lag by well under
         # 1.5 s of the obstacle's motion (0.1-0.7 s measured)
         motion = CROSSING.obstacles[k].motion
-        speed = float(np.linalg.norm(motion.velocity_ned_mps)) if motion is not None else 0.0
+        if motion is None:
+            speed = 0.0
+        elif isinstance(motion, CircularMotion):
+            speed = motion.speed_mps
+        else:
+            speed = float(np.linalg.norm(motion.velocity_ned_mps))
         assert bound <= 1.5 * speed + 0.1, (oid, bound)
         assert f"min clearance to {oid}" in page
     assert control.min_clearance_by_obstacle_m["mast"] == pytest.approx(want["mast"], abs=1e-3)
@@ -212,7 +227,10 @@ def test_mqtt_flight_without_config_has_the_scenarios_obstacles(
 T0_US = 1_700_000_000_000_000
 
 
-def _obstacles(rows: list[tuple[str, tuple, tuple, float, float]]) -> ObstacleSet:
+Vec = tuple[float, float, float]
+
+
+def _obstacles(rows: list[tuple[str, Vec, Vec, float, float]]) -> ObstacleSet:
     return ObstacleSet(
         tuple(r[0] for r in rows),
         np.array([r[1] for r in rows], dtype=np.float64).reshape(-1, 3),
@@ -239,10 +257,10 @@ def _write_recorded(path: Path, mission: str) -> None:
     record of :data:`SNAPSHOTS` (encoded by the daemon's own recorder) and a companion
     NAMED_VALUE_FLOAT at :data:`LAST_SENT_MS`."""
     veh = MavlinkCodec(system_id=1, component_id=1)
-    rec = MavlinkCodec(system_id=1, component_id=service.RECORDER_COMPONENT_ID)
+    rec = MavlinkCodec(system_id=1, component_id=records.RECORDER_COMPONENT_ID)
     recorder = ObstacleRecorder(5.0)
     with TlogWriter(path=path) as w:
-        text = f"{service.MISSION_PREFIX}{mission}"
+        text = f"{records.MISSION_PREFIX}{mission}"
         w.write(T0_US, rec.send(build_message("STATUSTEXT", severity=6, text=text)), link=LINK_SENT)
         for i in range(251):
             t_ms = 20 * i
