@@ -98,9 +98,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from companion.config import StrictModel
 from companion.geo import ned_to_global
+from companion.mission.models import ObstacleConfig
 from companion.obstacles.schema import ObstacleFeed, PayloadError, encode_payload
 from companion.planner.types import FloatArray, ObstacleSet
-from companion.scenario.models import ObstacleConfig
 from sim_bridge.autopilot.core import HomeConfig
 from sim_bridge.autopilot.telemetry import Schedule
 
@@ -493,18 +493,7 @@ class ObstacleBroadcaster:
         quaternion_wxyz: ArrayLike,
     ) -> BroadcastOutput:
         """Everything due at simulated time ``t_s`` (boot = 0), for the vehicle's true pose."""
-        if not math.isfinite(t_s) or t_s < 0.0:
-            raise BroadcastError(f"t_s = {t_s!r}: must be finite and >= 0")
-        if t_s < self._t_s:
-            raise BroadcastError(f"time went back: {t_s} < {self._t_s}")
-        p = _vector(position_ned_m, 3)
-        if p is None:
-            raise BroadcastError(f"position_ned_m: a finite 3-vector, got {position_ned_m!r}")
-        q = _vector(quaternion_wxyz, 4)
-        if q is None or not math.sqrt(sum(c * c for c in q.tolist())) > 1e-9:
-            raise BroadcastError(
-                f"quaternion_wxyz: a finite non-zero 4-vector, got {quaternion_wxyz!r}"
-            )
+        p, q = self._checked_step(t_s, position_ned_m, quaternion_wxyz)
         self._t_s = t_s
         due = self._schedule.due(t_s)
         if not due:  # most frames: nothing more to do
@@ -521,6 +510,25 @@ class ObstacleBroadcaster:
             elif key == _MQTT_KEY:
                 payload = self.payload(t_s, obstacles)
         return BroadcastOutput(msgs, payload)
+
+    def _checked_step(
+        self, t_s: float, position_ned_m: ArrayLike, quaternion_wxyz: ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """:meth:`step`'s arguments checked (:class:`BroadcastError` naming the first bad
+        one): the position and attitude as float64 arrays."""
+        if not math.isfinite(t_s) or t_s < 0.0:
+            raise BroadcastError(f"t_s = {t_s!r}: must be finite and >= 0")
+        if t_s < self._t_s:
+            raise BroadcastError(f"time went back: {t_s} < {self._t_s}")
+        p = _vector(position_ned_m, 3)
+        if p is None:
+            raise BroadcastError(f"position_ned_m: a finite 3-vector, got {position_ned_m!r}")
+        q = _vector(quaternion_wxyz, 4)
+        if q is None or not math.sqrt(sum(c * c for c in q.tolist())) > 1e-9:
+            raise BroadcastError(
+                f"quaternion_wxyz: a finite non-zero 4-vector, got {quaternion_wxyz!r}"
+            )
+        return p, q
 
     # -- the kinds (each callable on its own; none touches the schedule) ----------------------
 

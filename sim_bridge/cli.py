@@ -59,10 +59,19 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _config(args: argparse.Namespace) -> Any:
+    """The ServerConfig: the ``--config`` file (or the defaults), the flags over it."""
     from sim_bridge.server import ServerConfig  # noqa: PLC0415
 
     base = load_toml_model(ServerConfig, args.config) if args.config else ServerConfig()
     data = base.model_dump()
+    _override_links(args, data)
+    _override_pacing(args, data)
+    _override_session(args, data)
+    return validate_model(ServerConfig, data, "command line")
+
+
+def _override_links(args: argparse.Namespace, data: dict[str, Any]) -> None:
+    """``--endpoint`` (each checked here, so the error names the flag) and ``--mqtt``."""
     if args.endpoint:
         for e in args.endpoint:
             try:
@@ -70,6 +79,15 @@ def _config(args: argparse.Namespace) -> Any:
             except EndpointError as exc:
                 raise ConfigError("--endpoint", [str(exc)]) from None
         data["endpoints"] = args.endpoint
+    if args.mqtt:
+        # the broadcaster already schedules the payloads in simulated time (10 Hz by
+        # default); the publisher's wall-clock cap must not thin them out when sim-bridge
+        # runs faster than real time
+        data["mqtt"] = {"rate_hz": 1000.0, **(data.get("mqtt") or {}), "url": args.mqtt}
+
+
+def _override_pacing(args: argparse.Namespace, data: dict[str, Any]) -> None:
+    """``--speed`` (which turns lockstep off), ``--lockstep``, its depth, ``--duration``."""
     if args.speed is not None:
         data["speed"] = args.speed
         data["lockstep"] = False
@@ -79,20 +97,18 @@ def _config(args: argparse.Namespace) -> Any:
         data["lockstep_depth"] = args.lockstep_depth
     if args.duration is not None:
         data["duration_s"] = args.duration
+
+
+def _override_session(args: argparse.Namespace, data: dict[str, Any]) -> None:
+    """``--personality`` and ``--signing-key`` (the key file read here)."""
     if args.personality:
         data["session"]["personality"] = args.personality
-    if args.mqtt:
-        # the broadcaster already schedules the payloads in simulated time (10 Hz by
-        # default); the publisher's wall-clock cap must not thin them out when sim-bridge
-        # runs faster than real time
-        data["mqtt"] = {"rate_hz": 1000.0, **(data.get("mqtt") or {}), "url": args.mqtt}
     if args.signing_key:
         data["session"]["signing_key_hex"] = read_signing_key(args.signing_key).hex()
-    return validate_model(ServerConfig, data, "command line")
 
 
 async def _run(args: argparse.Namespace) -> int:
-    from companion.scenario.models import load_scenario  # noqa: PLC0415
+    from sim_bridge.scenario import load_scenario  # noqa: PLC0415
     from sim_bridge.server import serve  # noqa: PLC0415
 
     scenario = load_scenario(args.scenario)

@@ -118,6 +118,7 @@ class LockstepClient:
         self._head_tail = bytes((*ids, MSG_SET_POSITION_TARGET_LOCAL_NED, 0, 0))
         self._record = record
         self._raw: list[bytes] = []
+        self._asked = False  # the position interval was asked for (once per run)
 
     def close(self) -> None:
         self._sock.close()
@@ -167,9 +168,7 @@ class LockstepClient:
     def run(self, until_time_boot_ms: int) -> LockstepResult:
         """Serve until a position at or past ``until_time_boot_ms``, or the server is gone."""
         res = LockstepResult(received=self._raw)
-        asked = False
-        codec = self._codec
-        sock = self._sock
+        self._asked = False
         record = self._record
         while True:
             got = self._recv()
@@ -178,34 +177,47 @@ class LockstepClient:
             data, peer = got
             if record:
                 self._raw.append(data)
-            i, n = 0, len(data)
-            while i + 10 <= n:
-                magic = data[i]
-                if magic == 0xFD:  # MAVLink 2: header 10, CRC 2, signature 13 if flagged
-                    length = data[i + 1] + (25 if data[i + 2] & 1 else 12)
-                elif magic == 0xFE:  # MAVLink 1: never a position from sim-bridge
-                    i += data[i + 1] + 8
-                    continue
-                else:
-                    break
-                if i + length > n:
-                    break
-                mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-                if mid == MSG_LOCAL_POSITION_NED:
-                    plen = data[i + 1]
-                    frame = data[i : i + length]
-                    if 4 <= plen <= _POS_LEN and _crc_ok(frame, 10 + plen, _POS_CRC_EXTRA):
-                        (stamp,) = _U32.unpack_from(frame, 10)
-                        res.positions += 1
-                        res.last_time_boot_ms = stamp
-                        sock.sendto(self._answer(stamp, frame[5], frame[6]), peer)
-                        res.setpoints_sent += 1
-                        if stamp >= until_time_boot_ms:
-                            return res
-                elif mid == MSG_HEARTBEAT and not asked:
-                    msg = codec.receive_frame(data[i : i + length])
-                    if msg is not None:
-                        asked = True
-                        sock.sendto(self._interval_command(msg), peer)
-                i += length
+            if self._serve_datagram(data, peer, res, until_time_boot_ms):
+                return res
         return res
+
+    def _serve_datagram(self, data: bytes, peer: Any, res: LockstepResult, until_ms: int) -> bool:
+        """Walk one datagram frame by frame on the headers: answer each position, ask for
+        positions on the first heartbeat. True once a position at or past ``until_ms`` has
+        been answered (the rest of the datagram is not read)."""
+        i, n = 0, len(data)
+        while i + 10 <= n:
+            magic = data[i]
+            if magic == 0xFD:  # MAVLink 2: header 10, CRC 2, signature 13 if flagged
+                length = data[i + 1] + (25 if data[i + 2] & 1 else 12)
+            elif magic == 0xFE:  # MAVLink 1: never a position from sim-bridge
+                i += data[i + 1] + 8
+                continue
+            else:
+                break
+            if i + length > n:
+                break
+            mid = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            if mid == MSG_LOCAL_POSITION_NED:
+                if self._answer_position(data[i : i + length], peer, res, until_ms):
+                    return True
+            elif mid == MSG_HEARTBEAT and not self._asked:
+                msg = self._codec.receive_frame(data[i : i + length])
+                if msg is not None:
+                    self._asked = True
+                    self._sock.sendto(self._interval_command(msg), peer)
+            i += length
+        return False
+
+    def _answer_position(self, frame: bytes, peer: Any, res: LockstepResult, until_ms: int) -> bool:
+        """Answer one LOCAL_POSITION_NED frame (dropped unless its length and CRC check);
+        True when it was answered and is at or past ``until_ms``."""
+        plen = frame[1]
+        if not (4 <= plen <= _POS_LEN and _crc_ok(frame, 10 + plen, _POS_CRC_EXTRA)):
+            return False
+        (stamp,) = _U32.unpack_from(frame, 10)
+        res.positions += 1
+        res.last_time_boot_ms = stamp
+        self._sock.sendto(self._answer(stamp, frame[5], frame[6]), peer)
+        res.setpoints_sent += 1
+        return bool(stamp >= until_ms)

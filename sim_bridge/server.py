@@ -6,7 +6,9 @@ One :class:`~sim_bridge.session.SitlSession` (all simulation and MAVLink logic, 
 sits behind one :class:`~companion.io.udp.UdpLink` per endpoint. One ``TaskGroup`` runs the
 pacing loop, which, like an autopilot's main loop, takes in everything the links queued,
 advances simulated time by one frame of ``frame_s`` and sends what the session queued
-(several frames per datagram), plus the MQTT publisher when one is configured.
+(several frames per datagram), plus the MQTT publisher when one is configured. That edge
+is a :class:`SitlServer`, one method per concern (intake, output, the pacing loop and its
+two ways of holding a frame, shutdown, counters); :func:`serve` builds one and runs it.
 
 Pacing:
 
@@ -70,11 +72,11 @@ from companion.io import Direction, LinkClosedError
 from companion.io.busypoll import recv_polling
 from companion.io.udp import UdpLink, udp_port_bound
 from companion.link.endpoints import Endpoint, EndpointKind
-from companion.scenario.models import Scenario
 from sim_bridge.io.mqtt import MqttPublisher, MqttPublisherConfig
+from sim_bridge.scenario import Scenario
 from sim_bridge.session import MAX_LOCKSTEP_DEPTH, SessionConfig, SitlSession
 
-__all__ = ["ServerConfig", "ServerStats", "serve"]
+__all__ = ["ServerConfig", "ServerStats", "SitlServer", "serve"]
 
 logger = logging.getLogger(__name__)
 
@@ -248,6 +250,304 @@ class ServerStats:
     mqtt: dict[str, Any] = field(default_factory=dict)  # publisher counters at the end
 
 
+def _session_config(config: ServerConfig) -> SessionConfig:
+    """The session's config, with the MQTT payloads switched off when there is no broker
+    (the JSON payloads nobody will publish are not built)."""
+    session_cfg = config.session
+    if config.mqtt is None and session_cfg.broadcast.mqtt.enabled:
+        cast = session_cfg.broadcast
+        session_cfg = session_cfg.model_copy(
+            update={
+                "broadcast": cast.model_copy(
+                    update={"mqtt": cast.mqtt.model_copy(update={"enabled": False})}
+                )
+            }
+        )
+    return session_cfg
+
+
+class SitlServer:
+    """sim-bridge's asyncio edge: one session behind one UDP link per endpoint (see the
+    module notes). Built with everything it needs (no I/O in the constructor); :meth:`run`
+    opens the links, serves until ``stop`` is set or ``duration_s`` of simulated time has
+    passed, closes everything and returns the :class:`ServerStats`. A server runs once: its
+    links are closed and its simulated time has moved on when :meth:`run` returns.
+
+    ``on_ready`` receives the local (host, port) of every link once they are open.
+    ``session`` replaces the session the server would build from ``scenario`` and
+    ``config`` (it must have one link per endpoint, the lockstep link first).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: ServerConfig,
+        *,
+        stop: asyncio.Event | None = None,
+        on_ready: Callable[[list[tuple[str, int]]], None] | None = None,
+        session: SitlSession | None = None,
+    ) -> None:
+        self._config = config
+        self._endpoints = config.parsed_endpoints()
+        self._session = session or SitlSession(
+            scenario,
+            _session_config(config),
+            n_links=len(self._endpoints),
+            lockstep_link=0,
+            lockstep_depth=config.lockstep_depth,
+            signing_clock=time.time,  # signing timestamps are compared with the peers' clocks
+        )
+        self._stop = stop or asyncio.Event()
+        self._on_ready = on_ready
+        self.stats = ServerStats()
+        sess = self._session
+        self._links = [
+            _SimUdpLink(endpoint=ep, codec=sess.codec(i), name=f"link{i}", queue_size=5000)
+            for i, ep in enumerate(self._endpoints)
+        ]
+        self._publisher = MqttPublisher(config=config.mqtt) if config.mqtt is not None else None
+        self._publisher_task: asyncio.Task[None] | None = None
+        self._spin_s = config.lockstep_spin_us * 1e-6
+        self._held: deque[Any] = deque()  # the lockstep link's messages after the answer
+        self._first_wait = True  # the first lockstep wait has the start timeout
+        # the pacing clock: simulated time sim0 was reached at wall time wall0 (loop time)
+        self._wall0 = 0.0
+        self._sim0 = 0.0
+        self._ran = False
+
+    async def run(self) -> ServerStats:
+        """Open the links, serve until stopped, close everything; the counters at the end."""
+        if self._ran:
+            raise RuntimeError("a SitlServer runs once")
+        self._ran = True
+        async with contextlib.AsyncExitStack() as stack:
+            for link in self._links:
+                await stack.enter_async_context(link)
+            if self._on_ready is not None:
+                self._on_ready([lk.local_address for lk in self._links])
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(self._pace(), name="sim-bridge pace")
+                if self._publisher is not None:
+                    self._publisher_task = tg.create_task(
+                        self._publisher.run(), name="sim-bridge mqtt"
+                    )
+                tg.create_task(self._watch_stop(), name="sim-bridge stop")
+        if self._publisher is not None:
+            pub = dataclasses.asdict(self._publisher.stats)
+            self.stats.mqtt = {k: v for k, v in pub.items() if isinstance(v, int | bool)}
+        return self.stats
+
+    # -- intake: the links' messages into the session ---------------------------------------
+
+    def _take_lockstep(self, msgs: list[Any]) -> None:
+        """The lockstep link's messages, in order, up to the one that answers what the
+        next frame waits for; later ones wait for the frame after (see the notes)."""
+        held = self._held
+        sess = self._session
+        held.extend(msgs)
+        if sess.lockstep_engaged and sess.lockstep_has_position:
+            while held and not sess.lockstep_answered:
+                sess.receive_message(0, held.popleft())
+        else:  # pacing by the clock (no position out yet, or the peer fell silent)
+            while held:
+                sess.receive_message(0, held.popleft())
+
+    def _take_in(self) -> None:
+        """What the links have queued goes into the simulation, in arrival order (the
+        lockstep link's up to the awaited answer)."""
+        sess = self._session
+        for i, link in enumerate(self._links):
+            if i == 0:
+                self._take_lockstep(link.drain())
+                continue
+            for msg in link.drain():
+                sess.receive_message(i, msg)
+
+    # -- output: the session's frames to the links, its payloads to the publisher -----------
+
+    def _flush(self) -> None:
+        per_link: dict[int, list[bytes]] = {}
+        for i, frame in self._session.outgoing():
+            per_link.setdefault(i, []).append(frame)
+        for i, frames in per_link.items():
+            self._links[i].send_frames_nowait(frames)
+
+    async def _offer_payloads(self) -> None:
+        """The MQTT payloads of the frame to the publisher (a latest-value slot). In
+        lockstep, a payload still unpublished when the next one is due holds the frame
+        (up to ``_PUBLISH_WAIT_S``, while the broker is connected): simulated time does
+        not outrun the publisher, so no payload is replaced unsent however fast the
+        frames go."""
+        payloads = self._session.take_payloads()
+        publisher = self._publisher
+        if publisher is None:
+            return
+        for payload in payloads:
+            if self._config.lockstep and publisher.pending and publisher.stats.connected:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(
+                        publisher.wait_until(lambda _s: not publisher.pending),
+                        _PUBLISH_WAIT_S,
+                    )
+            publisher.offer(payload)
+
+    # -- pacing -------------------------------------------------------------------------------
+
+    async def _wait_for_peer(self) -> bool:
+        """Lockstep: a peer on this machine that is not listening yet would lose the first
+        position (and the lockstep wait for its answer): start when it listens, or after
+        ``lockstep_start_timeout_s``. False when stopped meanwhile."""
+        loop = asyncio.get_running_loop()
+        stop = self._stop
+        deadline = loop.time() + self._config.lockstep_start_timeout_s
+        while _loopback_peer_missing(self._endpoints[0]) and loop.time() < deadline:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), _PEER_POLL_S)
+            if stop.is_set():
+                return False
+        return True
+
+    def _restart_clock(self) -> None:
+        """Pace by the clock from here: the next frame is due one frame after now."""
+        self._wall0 = asyncio.get_running_loop().time()
+        self._sim0 = self._session.t_s
+
+    def _finished(self) -> bool:
+        """``duration_s`` of simulated time has passed."""
+        duration_s = self._config.duration_s
+        return duration_s is not None and self._session.t_s >= duration_s - 1e-9
+
+    def _lockstep_due(self) -> bool:
+        """The next frame waits for the peer's answer: lockstep needs a position to answer,
+        so an autopilot that streams nothing until asked (ArduPilot) is paced by the clock
+        until it does, and so is a peer that fell silent until it answers again."""
+        sess = self._session
+        return self._config.lockstep and sess.lockstep_engaged and sess.lockstep_has_position
+
+    async def _wait_answer(self, timeout_s: float) -> bool:
+        """Wait (wall time) until the last position sent on the lockstep link is answered.
+
+        The socket is read synchronously (:meth:`_SimUdpLink.pump`) in slices of at
+        most ``_BLOCK_SLICE_S``; between slices the event loop runs, so a stop request,
+        the MQTT publisher and the other links are served while a peer is slow.
+        """
+        sess = self._session
+        stop = self._stop
+        lock_link = self._links[0]
+        spin_s = self._spin_s
+        deadline = time.monotonic() + timeout_s
+        self._take_in()
+        while not sess.lockstep_answered:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return False
+            if lock_link.pump(min(remaining, _BLOCK_SLICE_S), spin_s):
+                self._take_lockstep(lock_link.drain())  # only it has been read since take_in
+            else:
+                await asyncio.sleep(0)
+                if stop.is_set():
+                    return False
+                self._take_in()
+        return True
+
+    async def _step_lockstep(self) -> bool:
+        """Hold the frame until the peer answers (False: stopped meanwhile). A peer silent
+        for the timeout (the start timeout for the first answer) is left behind: the loop
+        paces by the clock until it answers again."""
+        cfg = self._config
+        stats = self.stats
+        limit = cfg.lockstep_start_timeout_s if self._first_wait else cfg.lockstep_timeout_s
+        self._first_wait = False
+        w0 = time.perf_counter()
+        answered = await self._wait_answer(limit)
+        stats.lockstep_wait_s += time.perf_counter() - w0
+        if not answered:
+            if self._stop.is_set():
+                return False
+            stats.lockstep_timeouts += 1
+            self._session.disengage_lockstep()
+            self._restart_clock()
+        else:
+            stats.lockstep_frames += 1
+            self._restart_clock()
+            # the event loop's turn (signals, MQTT, the other links): the answer was read
+            # without it
+            await asyncio.sleep(0)
+        return True
+
+    async def _step_clock(self) -> bool:
+        """Hold the frame until the wall clock reaches it (False: stopped meanwhile)."""
+        cfg = self._config
+        stop = self._stop
+        loop = asyncio.get_running_loop()
+        due = self._wall0 + (self._session.t_s + cfg.frame_s - self._sim0) / cfg.speed
+        delay = due - loop.time()
+        if delay > 0:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), delay)
+            return not stop.is_set()
+        # catching up (the process was starved): still the event loop's turn every frame,
+        # so what arrived meanwhile is read as the frames go, as PX4's MAVLink thread would
+        # go on reading; else a stall of 1 s of simulated time would look like a silent
+        # peer (PX4's offboard loss) though its setpoints kept coming
+        await asyncio.sleep(0)
+        return True
+
+    def _frame(self) -> None:
+        """One frame: take in what arrived, advance ``frame_s``, send the frames it queued
+        (its MQTT payloads go to the publisher after: :meth:`_offer_payloads`)."""
+        sess = self._session
+        self._take_in()
+        sess.advance(sess.t_s + self._config.frame_s)
+        self.stats.frames += 1
+        self._flush()
+
+    async def _pace(self) -> None:
+        """The pacing loop (see the module notes); it sets ``stop`` when it ends."""
+        cfg = self._config
+        stop = self._stop
+        if cfg.lockstep and not await self._wait_for_peer():
+            return
+        self._restart_clock()
+        t0 = time.perf_counter()
+        if cfg.lockstep:
+            self._session.engage_lockstep()
+        self._flush()
+        try:
+            while not stop.is_set() and not self._finished():
+                if self._lockstep_due():
+                    go = await self._step_lockstep()
+                else:
+                    go = await self._step_clock()
+                if not go:
+                    break
+                self._frame()
+                await self._offer_payloads()
+        except LinkClosedError:
+            pass  # stopping: the links were closed under a wait
+        finally:
+            self._record_end(t0)
+            stop.set()
+
+    # -- shutdown and counters ----------------------------------------------------------------
+
+    def _record_end(self, t0: float) -> None:
+        """The counters at the end of the pacing loop (which started at ``t0``, perf s)."""
+        stats = self.stats
+        sess = self._session
+        stats.wall_s = time.perf_counter() - t0
+        stats.sim_s = sess.t_s
+        stats.session = sess.stats()
+
+    async def _watch_stop(self) -> None:
+        """On ``stop``: close the links (which ends a wait on them) and the publisher."""
+        await self._stop.wait()
+        for link in self._links:
+            await link.aclose()
+        if self._publisher_task is not None:
+            self._publisher_task.cancel()
+
+
 async def serve(
     scenario: Scenario,
     config: ServerConfig,
@@ -259,200 +559,7 @@ async def serve(
     """Run sim-bridge until ``stop`` is set or ``duration_s`` of simulated time has passed.
 
     ``on_ready`` receives the local (host, port) of every link once they are open.
+    (A :class:`SitlServer` built and run once.)
     """
-    endpoints = config.parsed_endpoints()
-    session_cfg = config.session
-    if config.mqtt is None and session_cfg.broadcast.mqtt.enabled:
-        # no broker: do not build the JSON payloads nobody will publish
-        cast = session_cfg.broadcast
-        session_cfg = session_cfg.model_copy(
-            update={
-                "broadcast": cast.model_copy(
-                    update={"mqtt": cast.mqtt.model_copy(update={"enabled": False})}
-                )
-            }
-        )
-    sess = session or SitlSession(
-        scenario,
-        session_cfg,
-        n_links=len(endpoints),
-        lockstep_link=0,
-        lockstep_depth=config.lockstep_depth,
-        signing_clock=time.time,  # signing timestamps are compared with the peers' clocks
-    )
-    stop = stop or asyncio.Event()
-    stats = ServerStats()
-    links = [
-        _SimUdpLink(endpoint=ep, codec=sess.codec(i), name=f"link{i}", queue_size=5000)
-        for i, ep in enumerate(endpoints)
-    ]
-    publisher = MqttPublisher(config=config.mqtt) if config.mqtt is not None else None
-    async with contextlib.AsyncExitStack() as stack:
-        for link in links:
-            await stack.enter_async_context(link)
-        if on_ready is not None:
-            on_ready([lk.local_address for lk in links])
-
-        held: deque[Any] = deque()  # the lockstep link's messages after the awaited answer
-
-        def take_lockstep(msgs: list[Any]) -> None:
-            """The lockstep link's messages, in order, up to the one that answers what the
-            next frame waits for; later ones wait for the frame after (see the notes)."""
-            held.extend(msgs)
-            if sess.lockstep_engaged and sess.lockstep_has_position:
-                while held and not sess.lockstep_answered:
-                    sess.receive_message(0, held.popleft())
-            else:  # pacing by the clock (no position out yet, or the peer fell silent)
-                while held:
-                    sess.receive_message(0, held.popleft())
-
-        def take_in() -> None:
-            """What the links have queued goes into the simulation, in arrival order (the
-            lockstep link's up to the awaited answer)."""
-            for i, link in enumerate(links):
-                if i == 0:
-                    take_lockstep(link.drain())
-                    continue
-                for msg in link.drain():
-                    sess.receive_message(i, msg)
-
-        async def wait_answer(timeout_s: float) -> bool:
-            """Wait (wall time) until the last position sent on the lockstep link is answered.
-
-            The socket is read synchronously (:meth:`_SimUdpLink.pump`) in slices of at
-            most ``_BLOCK_SLICE_S``; between slices the event loop runs, so a stop request,
-            the MQTT publisher and the other links are served while a peer is slow.
-            """
-            lock_link = links[0]
-            spin_s = config.lockstep_spin_us * 1e-6
-            deadline = time.monotonic() + timeout_s
-            take_in()
-            while not sess.lockstep_answered:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                if lock_link.pump(min(remaining, _BLOCK_SLICE_S), spin_s):
-                    take_lockstep(lock_link.drain())  # only it has been read since take_in
-                else:
-                    await asyncio.sleep(0)
-                    if stop.is_set():
-                        return False
-                    take_in()
-            return True
-
-        def flush() -> None:
-            per_link: dict[int, list[bytes]] = {}
-            for i, frame in sess.outgoing():
-                per_link.setdefault(i, []).append(frame)
-            for i, frames in per_link.items():
-                links[i].send_frames_nowait(frames)
-
-        async def offer_payloads() -> None:
-            """The MQTT payloads of the frame to the publisher (a latest-value slot). In
-            lockstep, a payload still unpublished when the next one is due holds the frame
-            (up to ``_PUBLISH_WAIT_S``, while the broker is connected): simulated time does
-            not outrun the publisher, so no payload is replaced unsent however fast the
-            frames go."""
-            payloads = sess.take_payloads()
-            if publisher is None:
-                return
-            for payload in payloads:
-                if config.lockstep and publisher.pending and publisher.stats.connected:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(
-                            publisher.wait_until(lambda _s: not publisher.pending),
-                            _PUBLISH_WAIT_S,
-                        )
-                publisher.offer(payload)
-
-        async def pace() -> None:
-            loop = asyncio.get_running_loop()
-            if config.lockstep:
-                # a peer on this machine that is not listening yet would lose the first
-                # position (and the lockstep wait for its answer): start when it listens
-                deadline = loop.time() + config.lockstep_start_timeout_s
-                while _loopback_peer_missing(endpoints[0]) and loop.time() < deadline:
-                    with contextlib.suppress(TimeoutError):
-                        await asyncio.wait_for(stop.wait(), _PEER_POLL_S)
-                    if stop.is_set():
-                        return
-            wall0 = loop.time()
-            sim0 = sess.t_s
-            t0 = time.perf_counter()
-            if config.lockstep:
-                sess.engage_lockstep()
-            flush()
-            first = True
-            try:
-                while not stop.is_set():
-                    if config.duration_s is not None and sess.t_s >= config.duration_s - 1e-9:
-                        break
-                    # lockstep needs a position to answer: an autopilot that streams nothing
-                    # until asked (ArduPilot) is paced by the clock until it does
-                    if config.lockstep and sess.lockstep_engaged and sess.lockstep_has_position:
-                        limit = (
-                            config.lockstep_start_timeout_s if first else config.lockstep_timeout_s
-                        )
-                        first = False
-                        w0 = time.perf_counter()
-                        answered = await wait_answer(limit)
-                        stats.lockstep_wait_s += time.perf_counter() - w0
-                        if not answered:
-                            if stop.is_set():
-                                break
-                            stats.lockstep_timeouts += 1
-                            sess.disengage_lockstep()
-                            wall0, sim0 = loop.time(), sess.t_s
-                        else:
-                            stats.lockstep_frames += 1
-                            wall0, sim0 = loop.time(), sess.t_s
-                            # the event loop's turn (signals, MQTT, the other links): the
-                            # answer was read without it
-                            await asyncio.sleep(0)
-                    else:
-                        due = wall0 + (sess.t_s + config.frame_s - sim0) / config.speed
-                        delay = due - loop.time()
-                        if delay > 0:
-                            with contextlib.suppress(TimeoutError):
-                                await asyncio.wait_for(stop.wait(), delay)
-                            if stop.is_set():
-                                break
-                        else:
-                            # catching up (the process was starved): still the event loop's
-                            # turn every frame, so what arrived meanwhile is read as the
-                            # frames go, as PX4's MAVLink thread would go on reading; else a
-                            # stall of 1 s of simulated time would look like a silent peer
-                            # (PX4's offboard loss) though its setpoints kept coming
-                            await asyncio.sleep(0)
-                    take_in()
-                    sess.advance(sess.t_s + config.frame_s)
-                    stats.frames += 1
-                    flush()
-                    await offer_payloads()
-            except LinkClosedError:
-                pass  # stopping: the links were closed under a wait
-            finally:
-                stats.wall_s = time.perf_counter() - t0
-                stats.sim_s = sess.t_s
-                stats.session = sess.stats()
-                stop.set()
-
-        async def watch_stop() -> None:
-            await stop.wait()
-            for link in links:
-                await link.aclose()
-            if publisher_task is not None:
-                publisher_task.cancel()
-
-        async with asyncio.TaskGroup() as tg:
-            tg.create_task(pace(), name="sim-bridge pace")
-            publisher_task = (
-                tg.create_task(publisher.run(), name="sim-bridge mqtt")
-                if publisher is not None
-                else None
-            )
-            tg.create_task(watch_stop(), name="sim-bridge stop")
-    if publisher is not None:
-        pub = dataclasses.asdict(publisher.stats)
-        stats.mqtt = {k: v for k, v in pub.items() if isinstance(v, int | bool)}
-    return stats
+    server = SitlServer(scenario, config, stop=stop, on_ready=on_ready, session=session)
+    return await server.run()

@@ -40,12 +40,13 @@ from pydantic import Field
 from companion.config import StrictModel
 from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
 from companion.link.framing import FrameEncoder
-from companion.scenario.models import BouncingMotion, Scenario
-from companion.scenario.world import World
+from companion.mission.models import BouncingMotion
+from companion.mission.world import World
 from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
 from sim_bridge.autopilot.core import Autopilot, Personality, SitlConfig
 from sim_bridge.autopilot.px4 import Px4Personality
 from sim_bridge.broadcast import BroadcastConfig, ObstacleBroadcaster
+from sim_bridge.scenario import Scenario
 from sim_bridge.vehicle.quadrotor import QuadrotorPlant
 from sim_bridge.wind import build_wind
 
@@ -233,32 +234,49 @@ class SitlSession:
 
     def outgoing_messages(self) -> list[tuple[int, Any]]:
         """What the autopilot (and the world's broadcasts) queued, as (link, message)."""
-        ap = self.autopilot
-        pairs = ap.drain()
-        t_s = ap.t_s
-        if not self.broadcaster.idle_at(t_s):  # most frames: nothing due, world not read
-            st = ap.state
-            cast = self.broadcaster.step(
-                t_s, self.world.snapshot(), st.position_ned_m, st.quaternion_wxyz
-            )
-            if cast.messages:
-                for lk in self._links.codecs:
-                    pairs.extend((lk, m) for m in cast.messages)
-            if cast.payload is not None:
-                self._payloads.append(cast.payload)
+        pairs = self.autopilot.drain()
+        self._add_broadcasts(pairs)
         if self._extra is not None:
-            for link, msg in self._extra(ap.t_s, self):
-                if link is None:
-                    pairs.extend((lk, msg) for lk in self._links.codecs)
-                else:
-                    pairs.append((link, msg))
+            self._add_extra(pairs, self._extra)
+        return self._route(pairs)
+
+    def _add_broadcasts(self, pairs: list[tuple[int, Any]]) -> None:
+        """The world's broadcasts due now, to every link (their MQTT payload kept for
+        :meth:`take_payloads`)."""
+        ap = self.autopilot
+        t_s = ap.t_s
+        if self.broadcaster.idle_at(t_s):  # most frames: nothing due, world not read
+            return
+        st = ap.state
+        cast = self.broadcaster.step(
+            t_s, self.world.snapshot(), st.position_ned_m, st.quaternion_wxyz
+        )
+        if cast.messages:
+            for lk in self._links.codecs:
+                pairs.extend((lk, m) for m in cast.messages)
+        if cast.payload is not None:
+            self._payloads.append(cast.payload)
+
+    def _add_extra(self, pairs: list[tuple[int, Any]], extra: ExtraTelemetry) -> None:
+        """The injected extra telemetry (link None: to every link)."""
+        for link, msg in extra(self.autopilot.t_s, self):
+            if link is None:
+                pairs.extend((lk, msg) for lk in self._links.codecs)
+            else:
+                pairs.append((link, msg))
+
+    def _route(self, pairs: list[tuple[int, Any]]) -> list[tuple[int, Any]]:
+        """The pairs whose link exists, counted; the positions sent on the lockstep link
+        remembered (the last ``depth`` of them)."""
         lock = self._lock
+        codecs = self._links.codecs
+        counters = self._links.counters
         out: list[tuple[int, Any]] = []
         for link, msg in pairs:
-            if link not in self._links.codecs:
+            if link not in codecs:
                 continue
             out.append((link, msg))
-            self._links.counters[link].frames_out += 1
+            counters[link].frames_out += 1
             if link == lock.link and msg.get_msgId() == MSG_LOCAL_POSITION_NED:
                 lock.sent.append(int(msg.time_boot_ms))
                 if len(lock.sent) > lock.depth:
