@@ -48,7 +48,7 @@ from collections import deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 from types import TracebackType
-from typing import Any, Self
+from typing import Any, Final, Self
 
 from companion.link.codec import LinkError, LocalProtocolError, MavlinkCodec, MavMessage
 from companion.link.endpoints import Endpoint, EndpointKind
@@ -74,6 +74,8 @@ class Direction(enum.StrEnum):
 
 
 RawHook = Callable[[Direction, bytes], None]
+#: for the read callback: an enum member looked up on its class costs ~10 times a global
+_IN: Final = Direction.IN
 
 
 class TransportError(LinkError):
@@ -111,6 +113,15 @@ class _State(enum.Enum):
     OPENING = "opening"
     OPEN = "open"
     CLOSED = "closed"
+
+
+def _split_point(msgs: list[MavMessage], split: Callable[[MavMessage], bool]) -> int:
+    """Where :attr:`MessageLink.split_after` cuts a batch: just after the last message it
+    holds for (the whole batch, ``len(msgs)``, when it holds for none)."""
+    for i in range(len(msgs) - 1, -1, -1):
+        if split(msgs[i]):
+            return i + 1
+    return len(msgs)
 
 
 class _MessageIterator:
@@ -241,34 +252,33 @@ class MessageLink:
         return _MessageIterator(self)
 
     def _deliver(self, msgs: list[MavMessage]) -> None:
-        inbox = self._inbox
-        hook = self.raw_hook
         take = self.on_messages
-        if take is not None:  # the consumer takes them as they come, nothing is queued
+        if take is None:
+            self._enqueue(msgs)
+        else:  # the consumer takes them as they come, nothing is queued
+            hook = self.raw_hook
             split = self.split_after
-            cut = len(msgs)
-            if split is not None:
-                for i in range(len(msgs) - 1, -1, -1):
-                    if split(msgs[i]):
-                        cut = i + 1
-                        break
+            cut = len(msgs) if split is None else _split_point(msgs, split)
             for part in (msgs[:cut], msgs[cut:]) if cut < len(msgs) else (msgs,):
                 if hook is not None:
                     for msg in part:
-                        hook(Direction.IN, bytes(msg.get_msgbuf()))
+                        hook(_IN, bytes(msg.get_msgbuf()))
                 if part:
                     take(part)
-            self._maybe_log()
-            return
+        self._maybe_log()
+
+    def _enqueue(self, msgs: list[MavMessage]) -> None:
+        """Into the inbox (each recorded by the raw hook first), the oldest dropped if full."""
+        inbox = self._inbox
+        hook = self.raw_hook
         for msg in msgs:
             if hook is not None:
-                hook(Direction.IN, bytes(msg.get_msgbuf()))
+                hook(_IN, bytes(msg.get_msgbuf()))
             if len(inbox) == inbox.maxlen:
                 self.stats.queue_dropped += 1
             inbox.append(msg)
         if msgs:
             self._ready.set()
-        self._maybe_log()
 
     def _maybe_log(self) -> None:
         cs = self.codec.stats

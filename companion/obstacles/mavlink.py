@@ -275,6 +275,36 @@ def _callsign(raw: Any) -> str:
     return "".join(ch for ch in text.upper() if "A" <= ch <= "Z" or "0" <= ch <= "9")[:8]
 
 
+def _home_wgs84(home: tuple[float, float, float] | None) -> Vec3:
+    """The home position (latitude, longitude in degrees, altitude AMSL in m), checked."""
+    if home is None:
+        raise _ignored("no_home")
+    try:
+        lat0, lon0, alt0 = (_num(c) for c in home)
+    except (_Drop, TypeError, ValueError):
+        raise _bad("bad_home") from None
+    if not (abs(lat0) <= 90.0 and abs(lon0) <= 180.0 and abs(alt0) <= 1e5):
+        raise _bad("bad_home")
+    return lat0, lon0, alt0
+
+
+def _adsb_velocity(msg: Any, flags: int) -> Vec3:
+    """An ADSB_VEHICLE's velocity in NED, m/s, from the fields its flags mark as valid."""
+    vn = ve = vd = 0.0
+    if flags & _FLAG_VELOCITY and flags & _FLAG_HEADING:
+        heading = _int(msg.heading)
+        if not 0 <= heading <= 36000:
+            raise _bad("bad_heading")
+        speed = _int(msg.hor_velocity) / 100.0
+        h = math.radians(heading / 100.0)
+        vn, ve = speed * math.cos(h), speed * math.sin(h)
+    if flags & _FLAG_VERTICAL:
+        vd = -_int(msg.ver_velocity) / 100.0
+    if max(abs(vn), abs(ve), abs(vd)) > 1e3:
+        raise _bad("out_of_bounds")
+    return vn, ve, vd
+
+
 def _one(oid: str, c: Vec3, r: float, v: Vec3 = (0.0, 0.0, 0.0), hh: float = 0.0) -> ObstacleSet:
     return ObstacleSet(
         (oid,),
@@ -474,14 +504,7 @@ class MavlinkObstacleParser:
         flags = _int(msg.flags)
         if flags & (_FLAG_COORDS | _FLAG_ALTITUDE) != (_FLAG_COORDS | _FLAG_ALTITUDE):
             raise _ignored("flags")
-        if home is None:
-            raise _ignored("no_home")
-        try:
-            lat0, lon0, alt0 = (_num(c) for c in home)
-        except (_Drop, TypeError, ValueError):
-            raise _bad("bad_home") from None
-        if not (abs(lat0) <= 90.0 and abs(lon0) <= 180.0 and abs(alt0) <= 1e5):
-            raise _bad("bad_home")
+        lat0, lon0, alt0 = _home_wgs84(home)
         if _int(msg.tslc) > cfg.adsb_max_tslc_s:
             raise _ignored("stale")
         lat, lon = _int(msg.lat) / 1e7, _int(msg.lon) / 1e7
@@ -489,24 +512,13 @@ class MavlinkObstacleParser:
             raise _bad("bad_coords")
         alt = _int(msg.altitude) / 1000.0
         centre = _in_bounds(global_to_ned(lat, lon, alt, lat0, lon0, alt0))
-        vn = ve = vd = 0.0
-        if flags & _FLAG_VELOCITY and flags & _FLAG_HEADING:
-            heading = _int(msg.heading)
-            if not 0 <= heading <= 36000:
-                raise _bad("bad_heading")
-            speed = _int(msg.hor_velocity) / 100.0
-            h = math.radians(heading / 100.0)
-            vn, ve = speed * math.cos(h), speed * math.sin(h)
-        if flags & _FLAG_VERTICAL:
-            vd = -_int(msg.ver_velocity) / 100.0
-        if max(abs(vn), abs(ve), abs(vd)) > 1e3:
-            raise _bad("out_of_bounds")
+        velocity = _adsb_velocity(msg, flags)
         icao = _int(msg.ICAO_address) & 0xFFFFFFFF
         oid = f"ICAO-{icao:06X}"
         if cfg.adsb_id == "callsign" and flags & _FLAG_CALLSIGN:
             oid = _callsign(msg.callsign) or oid
         radius = self._emitter_radius.get(_int(msg.emitter_type), cfg.adsb_radius_m)
-        return ObstacleUpdate(_one(oid, centre, radius, (vn, ve, vd), cfg.adsb_half_height_m))
+        return ObstacleUpdate(_one(oid, centre, radius, velocity, cfg.adsb_half_height_m))
 
     @staticmethod
     def _src(msg: Any) -> tuple[int, int]:
