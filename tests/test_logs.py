@@ -57,7 +57,9 @@ def test_text_format_is_plain(restore_root) -> None:
 
 
 @given(st.text(), st.dictionaries(st.sampled_from(["a", "b", "c"]), st.floats() | st.text()))
-def test_any_message_and_extras_give_one_valid_json_line(msg: str, extra: dict) -> None:
+def test_any_message_and_extras_give_one_valid_json_line(
+    msg: str, extra: dict[str, float | str]
+) -> None:
     rec = logging.LogRecord("x", logging.INFO, __file__, 1, "%s", (msg,), None)
     for k, v in extra.items():
         setattr(rec, k, v)

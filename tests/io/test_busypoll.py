@@ -96,14 +96,14 @@ def test_the_busy_poll_loop_runs_an_echo_and_timers_like_the_standard_one():
         got: asyncio.Queue[bytes] = asyncio.Queue()
 
         class Echo(asyncio.DatagramProtocol):
-            def connection_made(self, transport):  # type: ignore[no-untyped-def]
+            def connection_made(self, transport):
                 self.t = transport
 
-            def datagram_received(self, data, addr):  # type: ignore[no-untyped-def]
+            def datagram_received(self, data, addr):
                 self.t.sendto(data, addr)
 
         class Sink(asyncio.DatagramProtocol):
-            def datagram_received(self, data, addr):  # type: ignore[no-untyped-def]
+            def datagram_received(self, data, addr):
                 got.put_nowait(data)
 
         server, _ = await loop.create_datagram_endpoint(Echo, local_addr=("127.0.0.1", 0))

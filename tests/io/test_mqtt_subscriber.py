@@ -109,7 +109,7 @@ def test_config_validates_before_any_io(tmp_path) -> None:
     with pytest.raises(MqttSubscriberError):
         MqttObstacleSubscriber(config={"url": "mqtt://127.0.0.1"})  # type: ignore[arg-type]
     with pytest.raises(TypeError):
-        MqttObstacleSubscriber(MqttSubscriberConfig())  # type: ignore[misc]
+        MqttObstacleSubscriber(MqttSubscriberConfig())  # type: ignore[call-arg]  # the misuse under test
     missing = tmp_path / "missing.pem"
     with pytest.raises(MqttSubscriberError):
         MqttObstacleSubscriber(

@@ -222,6 +222,7 @@ async def test_the_port_is_opened_for_exclusive_use(pty):
     tiocgexcl = 0x80045440  # Linux _IOR('T', 0x40, int)
     async with link_for(pty) as link:
         fd = link._fd
+        assert fd is not None  # open
         flag = fcntl.ioctl(fd, tiocgexcl, b"\0\0\0\0")
         assert int.from_bytes(flag, "little") == 1
 

@@ -110,7 +110,9 @@ def test_pymavlink_reads_what_the_writer_wrote(tmp_path, mavutil_v2):
     path = tmp_path / "flight.tlog"
     write_tlog(path, recs)
     codec = MavlinkCodec(system_id=9, component_id=9)
-    ours = [codec.receive_frame(f) for _, f in recs]
+    decoded = [codec.receive_frame(f) for _, f in recs]
+    ours = [m for m in decoded if m is not None]
+    assert len(ours) == len(decoded)  # every frame decoded
     conn = mavutil_v2.mavlink_connection(str(path), dialect="ardupilotmega")
     theirs = []
     try:

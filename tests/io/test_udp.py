@@ -12,6 +12,7 @@ from companion.io.serial import SerialLink
 from companion.io.udp import UdpLink
 from companion.link.codec import LocalProtocolError, MavlinkCodec, build_message
 from companion.link.endpoints import EndpointError
+from tests.fresh import fresh
 
 TIMEOUT_S = 5.0
 
@@ -48,7 +49,7 @@ async def test_two_links_talk_and_udpin_learns_the_peer():
         host, port = vehicle.local_address
         assert host == "127.0.0.1"
         assert port > 0
-        assert vehicle.peer is None
+        assert fresh(vehicle).peer is None
         async with client(port) as gcs:
             assert gcs.peer == ("127.0.0.1", port)
             assert gcs.send_nowait(heartbeat(1))
@@ -159,7 +160,7 @@ async def test_on_messages_splits_a_datagram_after_its_last_marked_message():
     """With ``split_after``, one datagram's messages go over in two parts: up to and
     including the last message the predicate holds for, then the rest; the raw hook records
     each part just before it is handed over (so a recorder sees the consumer's order)."""
-    events: list[tuple[str, object]] = []
+    events: list[tuple[str, bytes | list[int]]] = []  # ("hook", frame) or ("take", modes)
     vehicle = UdpLink(
         endpoint="udpin:127.0.0.1:0",
         codec=codec(1),
@@ -317,7 +318,7 @@ def test_constructor_validates_before_io():
     with pytest.raises(LocalProtocolError, match="codec"):
         UdpLink(endpoint="udpin:127.0.0.1:0", codec=object())  # type: ignore[arg-type]
     with pytest.raises(TypeError):
-        UdpLink("udpin:127.0.0.1:0", codec())  # type: ignore[misc]
+        UdpLink("udpin:127.0.0.1:0", codec())  # type: ignore[call-arg]  # the misuse under test
     link = UdpLink(endpoint="udpin:127.0.0.1:0", codec=codec())
     with pytest.raises(TransportError, match="not open"):
         _ = link.local_address

@@ -7,6 +7,7 @@ import math
 import random
 import struct
 from pathlib import Path
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -14,8 +15,10 @@ from hypothesis import strategies as st
 
 from companion.link.codec import (
     DropReason,
+    FieldValue,
     LocalProtocolError,
     MavlinkCodec,
+    MavMessage,
     RemoteProtocolError,
     RxStats,
     UnsignedFrame,
@@ -59,7 +62,7 @@ class Clock:
         return self.t
 
 
-def sample_messages() -> list:
+def sample_messages() -> list[MavMessage]:
     """A spread of the messages this project sends and receives."""
     return [
         build_message("HEARTBEAT", type=6, autopilot=8, base_mode=0, custom_mode=0,
@@ -108,7 +111,8 @@ def sample_messages() -> list:
 
 
 def _f32(x: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", x))[0]
+    rounded: float = struct.unpack("<f", struct.pack("<f", x))[0]
+    return rounded
 
 
 def fields_equal(a, b) -> bool:
@@ -129,7 +133,7 @@ def fields_equal(a, b) -> bool:
     return True
 
 
-def mavlink1_frame(msg, *, system: int, component: int, seq: int = 0) -> bytes:
+def mavlink1_frame(msg: MavMessage, *, system: int, component: int, seq: int = 0) -> bytes:
     """A MAVLink 1 frame from another system, packed by a plain pymavlink object."""
     mav = m2.MAVLink(None, system, component)
     mav.seq = seq
@@ -174,7 +178,7 @@ def test_constructor_validates(kw, needle):
 
 def test_constructor_is_keyword_only():
     with pytest.raises(TypeError):
-        MavlinkCodec(1, 1)  # type: ignore[misc]
+        MavlinkCodec(1, 1)  # type: ignore[call-arg]  # the misuse under test
 
 
 # -- encoding -----------------------------------------------------------------------------
@@ -249,6 +253,7 @@ def _value_strategy(field_type: str, length: int):
     if field_type == "char":
         alphabet = st.characters(min_codepoint=33, max_codepoint=126)
         return st.text(alphabet, max_size=max(length, 1))
+    one: st.SearchStrategy[float]  # integers too (int is accepted where float is)
     if field_type in ints:
         lo, hi = ints[field_type]
         one = st.integers(lo, hi)
@@ -280,11 +285,11 @@ def test_every_message_type_round_trips(case):
     assert b.stats.dropped_frames == 0
 
 
-def _extreme_values(cls) -> dict:
+def _extreme_values(cls: Any) -> dict[str, FieldValue]:
     highs = {"uint8_t": 255, "int8_t": -128, "uint16_t": 65535, "int16_t": -32768,
              "uint32_t": 2**32 - 1, "int32_t": -(2**31), "uint64_t": 2**64 - 1,
              "int64_t": -(2**63), "float": -1.5, "double": 1e300}  # fmt: skip
-    values = {}
+    values: dict[str, FieldValue] = {}
     for name, ftype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
         length = cls.array_lengths[cls.ordered_fieldnames.index(name)]
         if ftype == "char":
@@ -395,7 +400,8 @@ def test_bad_crc_unknown_id_and_flags_are_counted():
 def test_receive_frame_fast_path_and_fallback():
     c = codec()
     frames = [codec().send(m) for m in sample_messages()]
-    assert [c.receive_frame(f).get_type() for f in frames] == [
+    got = [c.receive_frame(f) for f in frames]
+    assert [None if m is None else m.get_type() for m in got] == [
         m.get_type() for m in sample_messages()
     ]
     assert c.receive_frame(frames[0][:-1]) is None  # not a whole frame: via the datagram path
@@ -529,11 +535,11 @@ def signed_pair(**b_kw) -> tuple[MavlinkCodec, MavlinkCodec, Clock]:
     return a, b, clock
 
 
-def command() -> object:
+def command() -> MavMessage:
     return sample_messages()[6]  # COMMAND_LONG
 
 
-def heartbeat() -> object:
+def heartbeat() -> MavMessage:
     return sample_messages()[0]
 
 
@@ -613,7 +619,8 @@ def test_replayed_frame_is_rejected():
 
 def _signature_timestamp(frame: bytes) -> int:
     lo, hi = struct.unpack("<IH", frame[-12:-6])
-    return lo | hi << 32
+    stamp: int = lo | hi << 32
+    return stamp
 
 
 def test_forged_future_timestamp_does_not_lock_out_the_sender():
@@ -721,8 +728,10 @@ def test_real_tlog_counts(name):
     c = codec()
     got_ids = set()
     for f in frames:
-        if c.receive_frame(f) is None and c.last_error.reason is DropReason.BAD_CRC:
-            got_ids.add(_msgid(f))
+        if c.receive_frame(f) is None:
+            assert c.last_error is not None  # every dropped frame leaves its reason there
+            if c.last_error.reason is DropReason.BAD_CRC:
+                got_ids.add(_msgid(f))
     s = c.stats
     assert (s.messages, s.bad_crc, s.unknown_id) == (messages, bad_crc, unknown)
     assert s.garbage_bytes == s.malformed == s.truncated == 0

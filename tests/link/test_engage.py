@@ -75,6 +75,12 @@ class Loop:
     def t(self) -> float:
         return self.ap.t_s
 
+    def state(self) -> EngageState:
+        """``eng.state`` now. A call, not the attribute, where a test asserts it changed:
+        mypy would keep the attribute narrowed across the steps that change it
+        (python/mypy#11969)."""
+        return self.eng.state
+
     def _gcs_msg(self, msg: Any) -> None:
         for m in self.sitl_rx.receive_datagram(self.gcs.send(msg)):
             self.ap.receive(GCS, m)
@@ -645,11 +651,11 @@ def test_link_loss_before_engagement_starts_over():
 
     lp = px4(EngageConfig(), drop)
     lp.run(6.0)
-    assert lp.eng.state is S.WAITING_PILOT
+    assert lp.state() is S.WAITING_PILOT
     lost[0] = True
     lp.run(4.0)
-    assert lp.eng.state is S.DISCOVERING
+    assert lp.state() is S.DISCOVERING
     lost[0] = False
     lp.run(2.0)
-    assert lp.eng.state is S.WAITING_PILOT
+    assert lp.state() is S.WAITING_PILOT
     assert S.CONFIGURING in lp.states[3:]

@@ -13,6 +13,7 @@ from companion.link.vehicle import AutopilotKind, Part, VehicleTracker, decode_m
 from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
 from sim_bridge.autopilot.px4 import Px4Personality
 from sim_bridge.autopilot.testing import OFFBOARD_LINK, Harness
+from tests.fresh import fresh
 
 
 def _codec(sysid: int, compid: int) -> MavlinkCodec:
@@ -80,14 +81,14 @@ def test_discovery_ignores_gcs_onboard_and_invalid_autopilot():
     feed(t, from_(7, 100, hb(type_=mav.MAV_TYPE_CAMERA, ap=mav.MAV_AUTOPILOT_INVALID)), 0.0)
     feed(t, from_(1, 1, local(100)), 0.0)  # before any autopilot heartbeat: not read
     assert not t.known
-    assert t.local is None
+    assert fresh(t).local is None
     feed(t, from_(1, 1, hb(custom=6 << 16, base=157)), 0.5)
     assert (t.system_id, t.component_id, t.kind) == (1, 1, AutopilotKind.PX4)
     assert t.armed
     assert t.in_companion_mode
     # another vehicle's position is ignored; the autopilot's is read
     feed(t, from_(2, 1, local(5, x=99.0)), 0.6)
-    assert t.local is None
+    assert fresh(t).local is None
     feed(t, from_(1, 1, local(1234)), 0.7)
     assert t.local is not None
     assert t.local.position_ned_m == (1.0, 2.0, -2.0)
@@ -100,8 +101,8 @@ def test_modes_decoded_per_autopilot():
     t = tracker()
     feed(t, from_(3, 1, hb(ap=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, custom=5, base=217)), 0.0)
     assert t.kind is AutopilotKind.ARDUPILOT
-    assert t.armed
-    assert not t.in_companion_mode  # LOITER
+    assert fresh(t).armed
+    assert not fresh(t).in_companion_mode  # LOITER
     feed(t, from_(3, 1, hb(ap=mav.MAV_AUTOPILOT_ARDUPILOTMEGA, custom=4, base=89)), 1.0)
     assert t.in_companion_mode
     assert not t.armed

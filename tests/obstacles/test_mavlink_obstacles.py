@@ -7,6 +7,7 @@ the parser sees what it would on a link: float32 fields, str callsigns, a source
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,7 +24,7 @@ from companion.obstacles.mavlink import (
     VehiclePose,
 )
 from companion.obstacles.store import ObstacleStore
-from companion.planner.types import ObstacleSet
+from companion.planner.types import FloatArray, ObstacleSet
 from sim_bridge.autopilot.core import HomeConfig
 from sim_bridge.broadcast import (
     BroadcastConfig,
@@ -68,7 +69,7 @@ def test_config_and_constructor_validate() -> None:
     with pytest.raises(ValidationError):
         MavlinkObstacleConfig(sector_radius_m=5.0, sector_max_radius_m=1.0)
     with pytest.raises(TypeError):
-        MavlinkObstacleParser(MavlinkObstacleConfig())  # type: ignore[misc]
+        MavlinkObstacleParser(MavlinkObstacleConfig())  # type: ignore[call-arg]  # the misuse under test
 
 
 def test_euler_pose_matches_the_sitl_yaw() -> None:
@@ -397,10 +398,11 @@ def _point(t_ms: int, x: float, y: float, n: int = 7):
     )
 
 
-def _vel(parser: MavlinkObstacleParser, msg) -> np.ndarray:
+def _vel(parser: MavlinkObstacleParser, msg: Any) -> FloatArray:
     u = parser.parse(msg)
     assert u is not None
-    return u.obstacles.velocity_ned_mps[0]
+    velocity: FloatArray = u.obstacles.velocity_ned_mps[0]
+    return velocity
 
 
 def test_3d_tracked_point_gets_its_velocity() -> None:

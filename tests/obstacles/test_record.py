@@ -14,7 +14,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from companion.io.tlog import iter_tlog
-from companion.link.codec import MavlinkCodec, build_message, dialect
+from companion.link.codec import MavlinkCodec, MavMessage, build_message, dialect
 from companion.link.framing import FrameEncoder
 from companion.obstacles.feed_record import (
     DATA_BYTES_PER_FRAME,
@@ -38,14 +38,14 @@ def oset(ids: list[str], xs: list[float] | None = None) -> ObstacleSet:
     c[:, 2] = -5.0
     v = np.zeros((n, 3))
     v[:, 1] = 1.5
-    return ObstacleSet(tuple(ids), c, v, np.full(n, 0.75), np.arange(n) * 0.5)
+    return ObstacleSet(tuple(ids), c, v, np.full(n, 0.75), np.arange(n, dtype=np.float64) * 0.5)
 
 
-def over_the_wire(msgs: list) -> list:
+def over_the_wire(msgs: list[MavMessage]) -> list[MavMessage]:
     """Pack with one codec, parse with another: what a tlog reader would get."""
     tx = MavlinkCodec(system_id=1, component_id=155)
     rx = MavlinkCodec(system_id=255, component_id=190)
-    out = []
+    out: list[MavMessage] = []
     for m in msgs:
         out.extend(rx.receive_data(tx.send(m)))
     return out

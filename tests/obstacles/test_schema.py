@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -47,13 +48,13 @@ EXAMPLE = b"""{
 HOME = (47.397742, 8.545594, 488.0)
 
 
-def header(**over) -> dict:
+def header(**over: Any) -> dict[str, Any]:
     d = {"schema": SCHEMA_NAME, "version": SCHEMA_VERSION, "seq": 1, "t_s": 0.0, "obstacles": []}
     d.update(over)
     return d
 
 
-def obstacle(**over) -> dict:
+def obstacle(**over: Any) -> dict[str, Any]:
     d = {"id": "a", "position_ned_m": [1.0, 2.0, -3.0], "radius_m": 1.0}
     d.update(over)
     return d
@@ -359,9 +360,9 @@ def test_python_callers_may_pass_lists_but_scalars_stay_strict():
 def test_models_are_frozen_and_forbid_extra_fields_from_python_too():
     feed = decode_payload(EXAMPLE)
     with pytest.raises(ValueError, match="frozen"):
-        feed.seq = 3  # type: ignore[misc]
+        feed.seq = 3
     with pytest.raises(ValueError, match="Extra inputs"):
-        FeedObstacle(id="a", position_ned_m=(0.0, 0.0, 0.0), radius_m=1.0, colour="red")  # type: ignore[call-arg]
+        FeedObstacle(id="a", position_ned_m=(0.0, 0.0, 0.0), radius_m=1.0, colour="red")
 
 
 # -- properties -----------------------------------------------------------------------------
@@ -400,7 +401,7 @@ def feeds(draw: st.DrawFn) -> ObstacleFeed:
         )
     )
     return ObstacleFeed(
-        schema=SCHEMA_NAME,
+        schema_=SCHEMA_NAME,
         version=SCHEMA_VERSION,
         seq=draw(st.integers(0, 2**63 - 1)),
         t_s=draw(finite(0.0, 1e11)),

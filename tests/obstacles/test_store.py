@@ -10,9 +10,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from companion.mission.models import ObstacleConfig
 from companion.obstacles.store import Obstacle, ObstacleStore, ObstacleStoreError
 from companion.planner.types import ObstacleSet
-from companion.scenario.models import ObstacleConfig
+from tests.fresh import fresh
 
 
 def ob(oid: str, x: float = 0.0, r: float = 1.0, v: float = 0.0) -> Obstacle:
@@ -34,7 +35,7 @@ def test_constructor_validates() -> None:
         with pytest.raises(ObstacleStoreError):
             store(**bad)
     with pytest.raises(TypeError):
-        ObstacleStore(1.0, 10)  # type: ignore[misc]
+        ObstacleStore(1.0, 10)  # type: ignore[call-arg]  # the misuse under test
 
 
 def test_upsert_and_snapshot_from_set_and_iterable() -> None:
@@ -102,7 +103,7 @@ def test_static_never_expire_and_are_not_overridden() -> None:
             motion={"kind": "linear", "velocity_ned_mps": (1, 0, 0)},
         ),
     ]
-    assert not s.moving_expected
+    assert not fresh(s).moving_expected
     s.set_static(cfg)
     assert s.moving_expected  # the moving one is expected from a feed, not stored
     assert s.snapshot(0.0).ids == ("pole",)
@@ -199,7 +200,7 @@ def test_feed_lost_detection() -> None:
     s = store()
     assert not s.feed_lost("mqtt", 100.0, 1.0)  # no movers expected: nothing to lose
     s.upsert("mqtt", [ob("still")], 0.0)
-    assert not s.moving_expected
+    assert not fresh(s).moving_expected
     s.upsert("mqtt", [ob("mover", v=2.0)], 1.0)
     assert s.moving_expected
     assert s.last_update_s("mqtt") == 1.0

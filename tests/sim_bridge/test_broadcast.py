@@ -12,11 +12,11 @@ from pydantic import ValidationError
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from companion.geo import ned_to_global
+from companion.mission.models import ObstacleConfig
+from companion.mission.world import World
 from companion.obstacles import decode_payload
 from companion.planner.limits import GeofenceConfig
 from companion.planner.types import ObstacleSet
-from companion.scenario.models import ObstacleConfig
-from companion.scenario.world import World
 from sim_bridge.autopilot.core import HomeConfig
 from sim_bridge.broadcast import (
     UINT16_MAX,
@@ -463,6 +463,7 @@ def test_the_payload_is_the_same_snapshot_as_the_messages():
     b = ObstacleBroadcaster.for_obstacles(cfgs)
     world.advance_to(2.0)
     out = b.step(2.0, world.snapshot(), (0.0, 0.0, -5.0), LEVEL)
+    assert out.payload is not None
     feed = decode_payload(out.payload)
     (o,) = feed.obstacles
     assert o.position_ned_m == pytest.approx((10.0, 2.0, -5.0))

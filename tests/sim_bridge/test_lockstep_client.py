@@ -6,8 +6,8 @@ from __future__ import annotations
 import socket
 import threading
 
-from companion.link.codec import MavlinkCodec, build_message
-from sim_bridge.lockstep_client import VELOCITY_ONLY_MASK, LockstepClient
+from companion.link.codec import MavlinkCodec, MavMessage, build_message
+from sim_bridge.lockstep_client import VELOCITY_ONLY_MASK, LockstepClient, LockstepResult
 
 
 def _setpoint(stamp: int, vel: tuple[float, float, float], sysid: int, compid: int):
@@ -81,7 +81,7 @@ def test_only_valid_positions_are_answered_and_the_interval_is_asked_once():
 
     bad = bytearray(position(20))
     bad[-1] ^= 0xFF  # broken CRC: not a position
-    result = {}
+    result: dict[str, LockstepResult] = {}
     th = threading.Thread(target=lambda: result.setdefault("r", client.run(60)))
     th.start()
     try:
@@ -89,7 +89,7 @@ def test_only_valid_positions_are_answered_and_the_interval_is_asked_once():
         sock.sendto(bytes(bad) + position(40) + b"\x00garbage", dest)
         sock.sendto(position(60), dest)
         peer = MavlinkCodec(system_id=255, component_id=190)
-        got = []
+        got: list[MavMessage] = []
         while len(got) < 3:
             got.extend(peer.receive_datagram(sock.recvfrom(65535)[0]))
     finally:

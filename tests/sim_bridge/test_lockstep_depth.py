@@ -6,13 +6,14 @@ function of what the peer sent, not of when it arrived."""
 from __future__ import annotations
 
 import threading
+from typing import Any
 
 import pytest
 from pydantic import ValidationError
 
 from companion.link.codec import MavlinkCodec, build_message
-from companion.scenario.models import load_scenario
 from sim_bridge.lockstep_client import LockstepClient, position_interval_command
+from sim_bridge.scenario import load_scenario
 from sim_bridge.server import ServerConfig
 from sim_bridge.session import SessionConfig, SitlSession
 from tests.sim_bridge.test_sitl_udp import lockstep_run, run_server
@@ -83,12 +84,12 @@ def test_lockstep_waits_for_a_loopback_peer_that_is_not_listening_yet():
     import socket
     import time
 
-    from companion.demo import free_udp_port
+    from fpid_harness.demo import free_udp_port
 
     port = free_udp_port()
     cfg = ServerConfig(endpoints=[f"udpout:127.0.0.1:{port}"], lockstep=True, duration_s=1.0)
     stop = threading.Event()
-    out: dict = {}
+    out: dict[str, Any] = {}
     th = run_server(cfg, stop, out)
     time.sleep(0.4)  # sim-bridge is up and waiting; nothing is bound at the port yet
     assert th.is_alive()

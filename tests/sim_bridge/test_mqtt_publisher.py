@@ -24,10 +24,10 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
+from companion.mission.models import ObstacleConfig
+from companion.mission.world import World
 from companion.obstacles import ObstacleFeed, decode_payload
 from companion.planner.limits import GeofenceConfig
-from companion.scenario.models import ObstacleConfig
-from companion.scenario.world import World
 from sim_bridge.broadcast import BroadcastConfig, MqttFeedConfig, ObstacleBroadcaster
 from sim_bridge.io.mqtt import (
     DEFAULT_TOPIC,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -19,12 +20,13 @@ from sim_bridge.vehicle.performance import (
     max_holdable_wind_mps,
     trim_in_wind,
 )
+from tests.fresh import fresh
 
 G = 9.80665
 AF = default_airframe()
 
 
-def airframe(**sections: dict) -> AirframeConfig:
+def airframe(**sections: dict[str, Any]) -> AirframeConfig:
     """The default airframe with some sections' fields replaced."""
     data = AF.model_dump()
     for name, fields in sections.items():
@@ -95,7 +97,8 @@ def test_hover_needs_exactly_mg():
     assert np.allclose(dyn.position, (0.0, 0.0, -50.0), atol=1e-9)
     assert np.allclose(dyn.velocity, 0.0, atol=1e-9)
     # 10 % less thrust: it sinks at 0.1 g at first
-    dyn.set_state(rotor_speeds_radps=tuple(x * math.sqrt(0.9) for x in w))
+    k = math.sqrt(0.9)
+    dyn.set_state(rotor_speeds_radps=(w[0] * k, w[1] * k, w[2] * k, w[3] * k))
     assert dyn.accel_now()[2] == pytest.approx(0.1 * G, rel=1e-9)
 
 
@@ -276,13 +279,13 @@ def test_battery_sags_with_load_and_discharge():
 
 def test_rests_on_the_ground_and_takes_off_only_with_enough_thrust():
     dyn = QuadrotorDynamics(AF, position_ned_m=(1.0, 2.0, 0.0))
-    assert dyn.landed
+    assert fresh(dyn).landed
     assert dyn.rotor_speeds == (0.0, 0.0, 0.0, 0.0)
     run(dyn, 2.0)
     assert dyn.position == (1.0, 2.0, 0.0)
     w = dyn.hover_rotor_speeds()
     run(dyn, 2.0, cmd=tuple(x * 0.99 for x in w))  # 2 % short of the weight
-    assert dyn.landed
+    assert fresh(dyn).landed
     assert dyn.position[2] == 0.0
     run(dyn, 1.0, cmd=tuple(x * 1.05 for x in w))  # 10 % over it
     assert not dyn.landed

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from companion.scenario.models import load_scenario
-from companion.sim.runner import run_scenario
+from sim_bridge.runner import run_scenario
+from sim_bridge.scenario import load_scenario
 
 
 def test_the_quadrotor_flies_the_paper_scenario_without_collisions():

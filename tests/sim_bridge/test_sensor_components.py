@@ -11,8 +11,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from companion.link.codec import MavlinkCodec
 from companion.obstacles.mavlink import MavlinkObstacleParser, VehiclePose
-from companion.scenario.models import load_scenario
 from sim_bridge.broadcast import BroadcastConfig
+from sim_bridge.scenario import load_scenario
 from sim_bridge.session import SessionConfig, SitlSession
 
 PAPER = load_scenario("paper")
@@ -82,7 +82,7 @@ def test_the_companion_parser_takes_them_from_the_vehicle_system():
     pose = VehiclePose.from_euler(tuple(st.position_ned_m.tolist()), *sess.autopilot.euler())
     home = sess.config.sitl.home
     home_wgs84 = (home.latitude_deg, home.longitude_deg, home.altitude_amsl_m)
-    ids = set()
+    ids: set[str] = set()
     for m in msgs:
         if m.get_type() in ("OBSTACLE_DISTANCE", "OBSTACLE_DISTANCE_3D", "ADSB_VEHICLE"):
             up = parser.parse(m, pose=pose, home_wgs84=home_wgs84)

@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
-from companion.scenario.models import BouncingMotion, ObstacleConfig, load_scenario
-from companion.scenario.world import World
+from companion.mission.models import BouncingMotion, ObstacleConfig
+from companion.mission.world import World
 from sim_bridge.autopilot.telemetry import Schedule
+from sim_bridge.scenario import load_scenario
 from sim_bridge.session import SessionConfig, SitlSession
 
 PAPER = load_scenario("paper")

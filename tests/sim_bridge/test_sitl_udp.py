@@ -16,12 +16,13 @@ import threading
 import time
 from contextlib import suppress
 from pathlib import Path
+from typing import Any
 
 import pytest
 
-from companion.link.codec import MavlinkCodec, signing_timestamp_from_unix
-from companion.scenario.models import load_scenario
+from companion.link.codec import MavlinkCodec, MavMessage, signing_timestamp_from_unix
 from sim_bridge.lockstep_client import LockstepClient
+from sim_bridge.scenario import load_scenario
 from sim_bridge.server import ServerConfig, serve
 
 SCENARIO = load_scenario("paper")
@@ -38,7 +39,7 @@ class Client:
         self.port = self.sock.getsockname()[1]
         self.codec = codec if codec is not None else MavlinkCodec(system_id=255, component_id=190)
         self.peer: tuple[str, int] | None = None
-        self.inbox: list = []
+        self.inbox: list[MavMessage] = []
 
     def pump(self, seconds: float) -> None:
         end = time.monotonic() + seconds
@@ -109,7 +110,7 @@ class Client:
         return results
 
 
-def run_server(cfg: ServerConfig, stop: threading.Event, out: dict) -> threading.Thread:
+def run_server(cfg: ServerConfig, stop: threading.Event, out: dict[str, Any]) -> threading.Thread:
     async def main() -> None:
         ev = asyncio.Event()
 
@@ -132,7 +133,7 @@ def px4_server():
     client = Client()
     cfg = ServerConfig(endpoints=[f"udpout:127.0.0.1:{client.port}"], speed=5.0)
     stop = threading.Event()
-    out: dict = {}
+    out: dict[str, Any] = {}
     th = run_server(cfg, stop, out)
     yield client, out
     stop.set()
@@ -222,7 +223,7 @@ def lockstep_run(
     *,
     depth: int = 1,
     velocity_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0),
-) -> tuple[list[bytes], dict]:
+) -> tuple[list[bytes], dict[str, Any]]:
     """sim-bridge in lockstep with a LockstepClient: the datagrams it received, the stats."""
     client = LockstepClient(
         rate_hz=50, velocity_ned_mps=velocity_ned_mps, record=True, spin_us=spin_us
@@ -235,7 +236,7 @@ def lockstep_run(
         lockstep_spin_us=spin_us,
     )
     stop = threading.Event()
-    out: dict = {}
+    out: dict[str, Any] = {}
     th = run_server(cfg, stop, out)
     res = client.run(int(seconds * 1000))
     th.join(20)
@@ -273,7 +274,7 @@ def test_signing_rejects_unsigned_commands_and_counts_them():
         session={"signing_key_hex": key.hex()},
     )
     stop = threading.Event()
-    out: dict = {}
+    out: dict[str, Any] = {}
     th = run_server(cfg, stop, out)
     try:
         assert c_signed.wait_for("HEARTBEAT").get_signed()
@@ -354,7 +355,7 @@ def test_pymavlink_client_flies_the_ardupilot_personality_and_guid_timeout_brake
         endpoints=[f"udpout:127.0.0.1:{c.port}"], speed=5.0, session={"personality": "ardupilot"}
     )
     stop = threading.Event()
-    out: dict = {}
+    out: dict[str, Any] = {}
     th = run_server(cfg, stop, out)
     try:
         hb = c.wait_for("HEARTBEAT")

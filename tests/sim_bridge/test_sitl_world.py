@@ -10,9 +10,9 @@ from pathlib import Path
 
 import aiomqtt
 
-from companion.link.codec import MavlinkCodec
-from companion.obstacles.schema import decode_payload
-from companion.scenario.models import load_scenario
+from companion.link.codec import MavlinkCodec, MavMessage
+from companion.obstacles.schema import ObstacleFeed, decode_payload
+from sim_bridge.scenario import load_scenario
 from sim_bridge.server import ServerConfig, serve
 
 SCENARIO = load_scenario("paper")
@@ -34,8 +34,12 @@ async def test_obstacles_on_mavlink_and_mqtt(mqtt_broker):
         duration_s=6.0,
         mqtt={"url": mqtt_broker.url, "topic": "test/obstacles", "rate_hz": 20.0},
     )
-    got: dict[str, list] = {"OBSTACLE_DISTANCE_3D": [], "ADSB_VEHICLE": [], "OBSTACLE_DISTANCE": []}
-    feeds = []
+    got: dict[str, list[MavMessage]] = {
+        "OBSTACLE_DISTANCE_3D": [],
+        "ADSB_VEHICLE": [],
+        "OBSTACLE_DISTANCE": [],
+    }
+    feeds: list[ObstacleFeed] = []
 
     async def mqtt_listener() -> None:
         async with aiomqtt.Client(hostname="127.0.0.1", port=mqtt_broker.port) as client:
