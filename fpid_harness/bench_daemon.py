@@ -45,8 +45,9 @@ from companion.link.codec import MavlinkCodec
 from companion.obstacles.record import ObstacleRecordReader
 from companion.obstacles.schema import ObstacleFeed, encode_payload
 from companion.planner.types import ObstacleSet
-from fpid_harness.demo import free_udp_port, write_companion_toml
+from fpid_harness.demo import write_companion_toml
 from fpid_harness.mosquitto import MosquittoBroker, find_mosquitto
+from fpid_harness.ports import free_udp_port
 
 __all__ = ["bench_daemon_realtime", "latency_from_tlog", "moving_obstacles"]
 

@@ -34,11 +34,11 @@ from companion.mission.metrics import FlightMetrics
 from companion.mission.world import World
 from companion.planner.paths import build_path
 from companion.planner.types import Setpoint
+from fpid_harness.ports import free_udp_port
 from sim_bridge.scenario import Scenario, load_scenario, resolve_scenario_path
 
 __all__ = [
     "broker_reachable",
-    "free_udp_port",
     "metrics_from_tlog",
     "run_demo",
     "write_companion_toml",
@@ -50,13 +50,6 @@ _PROJECT_ROOT = Path(__file__).resolve().parent.parent
 DEMO_BUSY_POLL_US = 1000.0
 #: sim-bridge computes the next frame while the companion plans (sim_bridge.server)
 DEMO_LOCKSTEP_DEPTH = 2
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def write_companion_toml(

@@ -21,9 +21,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["HOST", "MosquittoBroker", "TlsFiles", "find_mosquitto", "free_port"]
+from fpid_harness.ports import HOST, free_tcp_port
 
-HOST = "127.0.0.1"
+__all__ = ["HOST", "MosquittoBroker", "TlsFiles", "find_mosquitto"]
+
 START_TIMEOUT_S = 10.0
 STOP_TIMEOUT_S = 5.0
 
@@ -33,13 +34,6 @@ def find_mosquitto() -> str | None:
     if env:
         return env
     return shutil.which("mosquitto") or shutil.which("mosquitto", path="/usr/sbin:/usr/local/sbin")
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((HOST, 0))
-        return int(s.getsockname()[1])
 
 
 def _accepts(port: int) -> bool:
@@ -59,7 +53,7 @@ class MosquittoBroker:
         self.binary = binary
         self.workdir = workdir
         self.tls = tls
-        self.port = free_port() if port is None else port
+        self.port = free_tcp_port() if port is None else port
         self.config_path = workdir / "mosquitto.conf"
         self.log_path = workdir / "mosquitto.log"
         self._proc: subprocess.Popen[bytes] | None = None
@@ -118,7 +112,7 @@ class MosquittoBroker:
                 self._started_once = True
                 return
             if attempt + 1 < attempts:
-                self.port = free_port()
+                self.port = free_tcp_port()
         raise RuntimeError(
             f"mosquitto did not start on {HOST}:{self.port} within {timeout_s} s; log:\n"
             + self.log()

@@ -27,16 +27,28 @@ CONFIGS = config_dir()
 pytest_plugins = ["tests.mqtt_broker", "tests.flights"]
 
 
+#: set by the process that made the run's cache; pytest-xdist's workers inherit it
+_OWN_CACHE = "FPID_TEST_CACHE"
+
+
 def pytest_configure(config: pytest.Config) -> None:
-    """Keep the test run from reading or writing the user's ~/.cache.
+    """Keep the test run from reading or writing the user's ~/.cache: one cache for the
+    run, made by the main process and shared by its xdist workers (which inherit the
+    environment), so the fuzzy tables are compiled once per run (writes are atomic).
 
     Set before collection, since test modules compile the fuzzy system at import.
     """
-    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="fpid-test-cache-")
+    if os.environ.get(_OWN_CACHE) and os.environ.get("PYTEST_XDIST_WORKER"):
+        return  # a worker: the main process's cache
+    cache = tempfile.mkdtemp(prefix="fpid-test-cache-")
+    os.environ["XDG_CACHE_HOME"] = cache
+    os.environ[_OWN_CACHE] = cache
 
 
 def pytest_unconfigure(config: pytest.Config) -> None:
-    shutil.rmtree(os.environ.get("XDG_CACHE_HOME", ""), ignore_errors=True)
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return  # the main process removes it, after every worker is done
+    shutil.rmtree(os.environ.get(_OWN_CACHE, ""), ignore_errors=True)
 
 
 @pytest.fixture(scope="session")

@@ -37,13 +37,12 @@ from pathlib import Path
 
 import pytest
 
-from fpid_harness.mosquitto import MosquittoBroker, TlsFiles, find_mosquitto, free_port
+from fpid_harness.mosquitto import MosquittoBroker, TlsFiles, find_mosquitto
 
 __all__ = [
     "MosquittoBroker",
     "TlsFiles",
     "find_mosquitto",
-    "free_port",
     "mqtt_broker",
     "mqtt_tls_broker",
     "running_broker",

@@ -5,7 +5,6 @@ ground-station link sees OFFBOARD while the companion flies, and an operator tak
 from __future__ import annotations
 
 import asyncio
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -15,13 +14,9 @@ from mavsdk.asyncio.plugins.action.action import ActionAsync
 from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
 from mavsdk.plugins.telemetry import FlightMode
 
+from tests.helpers import free_udp_port
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 async def first(gen, pred, limit_s: float):

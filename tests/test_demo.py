@@ -4,21 +4,23 @@ UDP; the flight record and its metrics come out (a smoke test of the whole loop)
 from __future__ import annotations
 
 import json
-import socket
 
 import pytest
 
 from companion.cli import main
 from companion.io.tlog import iter_tlog
+from tests.helpers import free_tcp_port
 
 
-def closed_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.mark.parametrize("personality", ["px4", "ardupilot"])
+@pytest.mark.parametrize(
+    "personality",
+    [
+        "px4",
+        # the ArduPilot personality is flown end to end in the default tier by
+        # tests/sim_bridge/test_sitl_udp.py and in memory by tests/test_core.py
+        pytest.param("ardupilot", marks=pytest.mark.slow),
+    ],
+)
 def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys, personality):
     out = tmp_path / "demo"
     rc = main(
@@ -32,7 +34,7 @@ def test_demo_flies_crossing_in_lockstep_over_mavlink(tmp_path, capsys, personal
             "--personality",
             personality,
             "--mqtt",
-            f"mqtt://127.0.0.1:{closed_tcp_port()}",  # no broker: obstacles on MAVLink
+            f"mqtt://127.0.0.1:{free_tcp_port()}",  # no broker: obstacles on MAVLink
         ]
     )
     m = json.loads(capsys.readouterr().out)

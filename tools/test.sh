@@ -24,4 +24,6 @@ echo "== ruff format"
 echo "== mypy"
 .venv/bin/mypy
 echo "== pytest"
-.venv/bin/python -m pytest "$@"
+# Two workers (pytest-xdist, work stealing): the default tier is CPU-bound and serial it
+# takes about 6 minutes on 2 cores. PYTEST_WORKERS=0 runs it in this process.
+.venv/bin/python -m pytest -n "${PYTEST_WORKERS:-2}" --dist worksteal "$@"

@@ -98,9 +98,9 @@ from companion.obstacles.feed_record import FeedProblem
 from companion.obstacles.record import RECORDER_COMPONENT_ID
 from companion.planner.planner import Planner
 from companion.planner.types import FloatArray, ObstacleSet, VehicleState
-from companion.records import FEED_SOURCE_MQTT
-from companion.replay.timeline import (
+from companion.records import (
     DIAGNOSTIC_NAMES,
+    FEED_SOURCE_MQTT,
     MSG_GLOBAL_POSITION_INT,
     MSG_HOME_POSITION,
     MSG_LOCAL_POSITION_NED,
@@ -108,6 +108,8 @@ from companion.replay.timeline import (
     MSG_SET_POSITION_TARGET_LOCAL_NED,
     MSG_TUNNEL,
     OBSTACLE_MESSAGE_IDS,
+)
+from companion.replay.timeline import (
     Event,
     Session,
     Source,

@@ -64,15 +64,12 @@ from companion.records import (
     DIAGNOSTIC_PREFIX,
     FEED_DATA,
     FEED_MARK,
-    MSG_ADSB_VEHICLE,
     MSG_ATTITUDE,
     MSG_GLOBAL_POSITION_INT,
     MSG_HEARTBEAT,
     MSG_HOME_POSITION,
     MSG_LOCAL_POSITION_NED,
     MSG_NAMED_VALUE_FLOAT,
-    MSG_OBSTACLE_DISTANCE,
-    MSG_OBSTACLE_DISTANCE_3D,
     MSG_SET_POSITION_TARGET_LOCAL_NED,
     MSG_STATUSTEXT,
     MSG_TUNNEL,
@@ -89,22 +86,7 @@ from companion.tlogread import (
 )
 
 __all__ = [
-    # the tlog vocabulary (companion.records), as the replay's modules import it from here
-    "DIAGNOSTIC_NAMES",
     "KEPT_MESSAGE_IDS",
-    "MSG_ADSB_VEHICLE",
-    "MSG_ATTITUDE",
-    "MSG_GLOBAL_POSITION_INT",
-    "MSG_HEARTBEAT",
-    "MSG_HOME_POSITION",
-    "MSG_LOCAL_POSITION_NED",
-    "MSG_NAMED_VALUE_FLOAT",
-    "MSG_OBSTACLE_DISTANCE",
-    "MSG_OBSTACLE_DISTANCE_3D",
-    "MSG_SET_POSITION_TARGET_LOCAL_NED",
-    "MSG_STATUSTEXT",
-    "MSG_TUNNEL",
-    "OBSTACLE_MESSAGE_IDS",
     # the reader's rules (companion.tlogread)
     "REBOOT_STEP_MS",
     "SESSION_GAP_S",

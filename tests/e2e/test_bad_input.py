@@ -25,7 +25,7 @@ import aiomqtt
 
 from companion.link.codec import MavlinkCodec, build_message
 from companion.obstacles.schema import PayloadProblem
-from fpid_harness.demo import free_udp_port, metrics_from_tlog
+from fpid_harness.demo import metrics_from_tlog
 from sim_bridge.io.mqtt import DEFAULT_TOPIC
 from sim_bridge.scenario import load_scenario
 from tests.e2e.harness import (
@@ -37,6 +37,7 @@ from tests.e2e.harness import (
     start_sim_bridge,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 GOOD = {
     "schema": "fpid-apfm/obstacles",

@@ -17,7 +17,6 @@ import pytest
 
 from companion.io.udp import UdpLink
 from companion.link.codec import MavlinkCodec, build_message
-from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     is_brake,
@@ -30,6 +29,7 @@ from tests.e2e.harness import (
     wait_until_bound,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 PX4_LOITER = 4 << 16 | 3 << 24  # AUTO.LOITER: what "Hold" is on PX4
 DO_SET_MODE = 176

@@ -12,8 +12,8 @@ import pytest
 from companion.link.codec import MavlinkCodec
 from companion.service import CompanionService
 from companion.settings import load_companion_config
-from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import write_companion_toml
+from tests.helpers import free_udp_port
 
 
 async def test_an_exception_in_the_intake_stops_the_daemon_and_is_raised(tmp_path, caplog):

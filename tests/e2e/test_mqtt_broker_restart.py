@@ -20,7 +20,6 @@ import time
 
 from companion.planner.types import ObstacleSet
 from companion.settings import FailsafeConfig
-from fpid_harness.demo import free_udp_port
 from sim_bridge.broadcast import MqttFeedConfig
 from tests.e2e.harness import (
     hspeed,
@@ -32,6 +31,7 @@ from tests.e2e.harness import (
     wait_for,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 MOVERS = {"bird_a", "bird_b", "drone_c", "balloon"}  # the crossing scenario's moving ones
 _FEED_TTL_S = MqttFeedConfig().ttl_s  # what sim-bridge puts in each obstacle (1 s)

@@ -17,7 +17,6 @@ import time
 import pytest
 
 from companion.planner.types import ObstacleSet, Setpoint, VehicleState
-from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     is_brake,
     read_tlog,
@@ -28,6 +27,7 @@ from tests.e2e.harness import (
     wait_for,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 FAULT_S = 1.0
 

@@ -17,7 +17,6 @@ import time
 
 import pytest
 
-from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,
@@ -32,6 +31,7 @@ from tests.e2e.harness import (
     wait_until_bound,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 
 @pytest.fixture

@@ -17,7 +17,6 @@ import os
 import signal
 import time
 
-from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     read_tlog,
@@ -29,6 +28,7 @@ from tests.e2e.harness import (
     wait_until_bound,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 STALL_S = 0.3
 SPEED = 4.0

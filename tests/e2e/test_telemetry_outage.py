@@ -22,7 +22,6 @@ import time
 import pytest
 
 from companion.settings import FailsafeConfig
-from fpid_harness.demo import free_udp_port
 from tests.e2e.harness import (
     PX4_OFFBOARD,
     UdpRelay,
@@ -39,6 +38,7 @@ from tests.e2e.harness import (
     wait_until_bound,
     write_companion_toml,
 )
+from tests.helpers import free_udp_port
 
 OUTAGE_S = 2.0
 STALE_S = FailsafeConfig().position_stale_s  # 0.5 s by default

@@ -13,7 +13,6 @@ import json
 import logging
 import subprocess
 import sys
-from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
@@ -45,13 +44,13 @@ from companion.obstacles.feed import FeedApplier, FeedApplierError, FeedStats, c
 from companion.obstacles.store import ObstacleStore
 from companion.planner.types import ObstacleSet
 from sim_bridge.io.mqtt import MqttPublisher, MqttPublisherConfig, MqttPublisherError
+from tests.helpers import WAIT_S, running_task
 
 if TYPE_CHECKING:
     from tests.mqtt_broker import MosquittoBroker
 
 pytest_plugins = ["tests.mqtt_broker"]
 
-WAIT_S = 10.0
 FAST = {"backoff_initial_s": 0.05, "backoff_max_s": 0.2, "connect_timeout_s": 1.0}
 
 
@@ -86,16 +85,8 @@ def probe(url: str, **over) -> Probe:
     return Probe(config=MqttClientConfig(url=url, **{**FAST, **over}))
 
 
-@contextlib.asynccontextmanager
-async def running(edge: Probe) -> AsyncIterator[asyncio.Task[None]]:
-    task = asyncio.create_task(edge.run(asyncio.get_running_loop().time), name="mqtt-probe")
-    try:
-        yield task
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            async with asyncio.timeout(WAIT_S):
-                await task
+def running(edge: Probe) -> contextlib.AbstractAsyncContextManager[asyncio.Task[None]]:
+    return running_task(edge.run(asyncio.get_running_loop().time), "mqtt-probe")
 
 
 async def until(edge: Probe, predicate) -> ProbeStats:

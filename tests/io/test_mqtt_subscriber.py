@@ -12,7 +12,6 @@ import contextlib
 import json
 import ssl
 import warnings
-from collections.abc import AsyncIterator
 from typing import TYPE_CHECKING
 
 import aiomqtt
@@ -25,13 +24,13 @@ from companion.obstacles import MAX_PAYLOAD_BYTES, ObstacleFeed, PayloadProblem,
 from companion.obstacles.store import Obstacle, ObstacleStore
 from companion.planner.types import ObstacleSet
 from sim_bridge.io.mqtt import parse_broker_url
+from tests.helpers import WAIT_S, running_task
 
 if TYPE_CHECKING:
     from tests.mqtt_broker import MosquittoBroker
 
 pytest_plugins = ["tests.mqtt_broker"]
 
-WAIT_S = 10.0
 TOPIC = "fpid-apfm/obstacles"
 FAST = {"backoff_initial_s": 0.05, "backoff_max_s": 0.2, "connect_timeout_s": 1.0}
 
@@ -60,18 +59,10 @@ def subscriber(url: str, **over) -> MqttObstacleSubscriber:
     return MqttObstacleSubscriber(config=MqttSubscriberConfig(url=url, **{**FAST, **over}))
 
 
-@contextlib.asynccontextmanager
-async def running(
+def running(
     sub: MqttObstacleSubscriber, store: ObstacleStore, clock: FakeClock
-) -> AsyncIterator[asyncio.Task[None]]:
-    task = asyncio.create_task(sub.run(store, clock), name="mqtt-obstacles")
-    try:
-        yield task
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            async with asyncio.timeout(WAIT_S):
-                await task
+) -> contextlib.AbstractAsyncContextManager[asyncio.Task[None]]:
+    return running_task(sub.run(store, clock), "mqtt-obstacles")
 
 
 async def wait(sub: MqttObstacleSubscriber, pred) -> None:

@@ -28,7 +28,7 @@ from companion.link.codec import (
     message_names,
     signing_timestamp_from_unix,
 )
-from companion.link.testing import ConnectionPair
+from tests.helpers import ConnectionPair
 
 m2 = dialect
 KEY = bytes(range(32))

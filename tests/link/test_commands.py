@@ -25,7 +25,7 @@ from companion.link.commands import (
     CommandResult,
 )
 from companion.link.engage import EngageConfig
-from companion.link.testing import ConnectionPair
+from tests.helpers import ConnectionPair
 
 AUTOPILOT = (1, 1)
 COMPANION = (1, 191)

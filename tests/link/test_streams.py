@@ -19,8 +19,8 @@ from companion.link.streams import (
     StreamNoteKind,
     TelemetryStreams,
 )
-from companion.link.testing import ConnectionPair
 from companion.link.vehicle import AutopilotKind
+from tests.helpers import ConnectionPair
 
 AUTOPILOT = (1, 1)
 COMPANION = (1, 191)

@@ -8,12 +8,12 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from companion.link.codec import MavlinkCodec, MavMessage, build_message
-from companion.link.testing import ConnectionPair
 from companion.link.vehicle import AutopilotKind, Part, VehicleTracker, decode_mode
 from sim_bridge.autopilot.ardupilot import ArduPilotPersonality
 from sim_bridge.autopilot.px4 import Px4Personality
-from sim_bridge.autopilot.testing import OFFBOARD_LINK, Harness
 from tests.fresh import fresh
+from tests.helpers import ConnectionPair
+from tests.sim_bridge.autopilot_harness import OFFBOARD_LINK, Harness
 
 
 def _codec(sysid: int, compid: int) -> MavlinkCodec:

@@ -220,7 +220,6 @@ async def test_broker_outage_flight_replays_exactly_but_at_its_time_boundaries(
     apart by the record times)."""
     import asyncio
 
-    from fpid_harness.demo import free_udp_port
     from tests.e2e.harness import (
         reaped,
         running_service,
@@ -229,6 +228,7 @@ async def test_broker_outage_flight_replays_exactly_but_at_its_time_boundaries(
         wait_for,
         write_companion_toml,
     )
+    from tests.helpers import free_udp_port
 
     port = free_udp_port()
     cfg = write_companion_toml(

@@ -14,7 +14,7 @@ from sim_bridge.autopilot.ardupilot import (
     GuidedSub,
     RtlStage,
 )
-from sim_bridge.autopilot.testing import GCS_LINK, OFFBOARD_LINK, Harness
+from tests.sim_bridge.autopilot_harness import GCS_LINK, OFFBOARD_LINK, Harness
 
 ACCEPTED = mav.MAV_RESULT_ACCEPTED
 FAILED = mav.MAV_RESULT_FAILED

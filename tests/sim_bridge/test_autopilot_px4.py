@@ -9,7 +9,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from sim_bridge.autopilot.px4 import Px4Personality, px4_custom_mode
-from sim_bridge.autopilot.testing import GCS_LINK, OFFBOARD_LINK, Harness
+from tests.sim_bridge.autopilot_harness import GCS_LINK, OFFBOARD_LINK, Harness
 
 ACCEPTED = mav.MAV_RESULT_ACCEPTED
 TEMP_REJECTED = mav.MAV_RESULT_TEMPORARILY_REJECTED

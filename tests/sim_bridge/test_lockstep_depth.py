@@ -84,7 +84,7 @@ def test_lockstep_waits_for_a_loopback_peer_that_is_not_listening_yet():
     import socket
     import time
 
-    from fpid_harness.demo import free_udp_port
+    from tests.helpers import free_udp_port
 
     port = free_udp_port()
     cfg = ServerConfig(endpoints=[f"udpout:127.0.0.1:{port}"], lockstep=True, duration_s=1.0)

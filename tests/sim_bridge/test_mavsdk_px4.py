@@ -4,7 +4,6 @@ flies sim-bridge's PX4 personality over loopback UDP, end to end."""
 from __future__ import annotations
 
 import asyncio
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,13 +16,9 @@ from mavsdk.asyncio.plugins.telemetry.telemetry import TelemetryAsync
 from mavsdk.plugins.offboard import VelocityNedYaw
 from mavsdk.plugins.telemetry import FlightMode
 
+from tests.helpers import free_udp_port
+
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 async def first(gen, pred=lambda _: True, limit_s: float = 20.0):
@@ -36,6 +31,9 @@ async def first(gen, pred=lambda _: True, limit_s: float = 20.0):
     return await asyncio.wait_for(scan(), limit_s)
 
 
+# slow: MAVSDK stays a peer in the default tier in tests/test_companion_e2e.py (it watches
+# the companion fly sim-bridge's PX4 personality); here it flies that personality itself
+@pytest.mark.slow
 async def test_mavsdk_flies_the_px4_personality():
     port = free_udp_port()
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)

@@ -11,11 +11,9 @@ import asyncio
 import contextlib
 import gc
 import itertools
-import socket
 import ssl
 import time
 import warnings
-from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -40,6 +38,7 @@ from sim_bridge.io.mqtt import (
     backoff_delays,
     parse_broker_url,
 )
+from tests.helpers import WAIT_S, free_tcp_port, running_task
 
 if TYPE_CHECKING:
     from tests.mqtt_broker import MosquittoBroker
@@ -48,7 +47,6 @@ if TYPE_CHECKING:
 # with the same line in tests/conftest.py this one is a no-op.
 pytest_plugins = ["tests.mqtt_broker"]
 
-WAIT_S = 10.0  # the bound on every wait; the conditions are normally met in milliseconds
 FAST = {
     "backoff_initial_s": 0.05,
     "backoff_max_s": 0.2,
@@ -58,26 +56,12 @@ FAST = {
 }
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def publisher(url: str, **over) -> MqttPublisher:
     return MqttPublisher(config=MqttPublisherConfig(url=url, **{**FAST, **over}))
 
 
-@contextlib.asynccontextmanager
-async def running(pub: MqttPublisher) -> AsyncIterator[asyncio.Task[None]]:
-    task = asyncio.create_task(pub.run(), name="mqtt-publisher")
-    try:
-        yield task
-    finally:
-        task.cancel()
-        with contextlib.suppress(asyncio.CancelledError):
-            async with asyncio.timeout(WAIT_S):
-                await task
+def running(pub: MqttPublisher) -> contextlib.AbstractAsyncContextManager[asyncio.Task[None]]:
+    return running_task(pub.run(), "mqtt-publisher")
 
 
 def accounted(pub: MqttPublisher) -> bool:
@@ -199,7 +183,7 @@ def test_bad_configuration_fails_at_construction_naming_the_rule(over, needle):
 
 def test_construction_validates_and_does_no_io(tmp_path: Path):
     # no event loop is running here, and no broker listens on that port
-    pub = MqttPublisher(config=MqttPublisherConfig(url=f"mqtt://127.0.0.1:{free_port()}"))
+    pub = MqttPublisher(config=MqttPublisherConfig(url=f"mqtt://127.0.0.1:{free_tcp_port()}"))
     assert pub.stats == PublisherStats()
     assert MqttPublisher().url == BrokerUrl("mqtt", "127.0.0.1", 1883)
     with pytest.raises(MqttPublisherError, match="config"):
@@ -224,7 +208,7 @@ def test_the_backoff_doubles_up_to_its_cap():
 
 
 def test_the_slot_keeps_only_the_latest_payload_and_counts_the_rest():
-    pub = publisher(f"mqtt://127.0.0.1:{free_port()}")
+    pub = publisher(f"mqtt://127.0.0.1:{free_tcp_port()}")
     for k in range(100):
         pub.offer(payload(k))
     assert pub.pending
@@ -348,7 +332,7 @@ async def test_payloads_older_than_max_age_are_not_published_after_a_reconnect(m
 
 
 async def test_an_absent_broker_never_blocks_the_caller():
-    port = free_port()  # nothing listens here
+    port = free_tcp_port()  # nothing listens here
     pub = publisher(f"mqtt://127.0.0.1:{port}")
     async with running(pub):
         await until(pub, lambda s: s.connect_failures >= 3)

@@ -1,4 +1,6 @@
-"""In-memory test helpers for the sans-IO link layer: two codecs wired back to back.
+"""The tests' helpers, in one place: free loopback ports (the harness's own), a task that
+runs while a block runs (an MQTT edge, a server), and two MAVLink codecs wired back to
+back in memory.
 
 :class:`ConnectionPair` is the MAVLink counterpart of the ``ConnectionPair`` helpers of h11 and
 wsproto: what one end sends is fed straight into the other end, so protocol code is tested
@@ -9,11 +11,18 @@ corrupt, split or drop bytes, and ``chunk`` feeds the receiver in pieces of that
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import asyncio
+import contextlib
+from collections.abc import AsyncIterator, Callable, Coroutine
+from typing import Any
 
 from companion.link.codec import LocalProtocolError, MavlinkCodec, MavMessage
+from fpid_harness.ports import free_tcp_port, free_udp_port
 
-__all__ = ["ConnectionPair"]
+__all__ = ["WAIT_S", "ConnectionPair", "free_tcp_port", "free_udp_port", "running_task"]
+
+#: the bound on every wait of a test (the conditions are normally met in milliseconds)
+WAIT_S = 10.0
 
 
 class ConnectionPair:
@@ -54,3 +63,19 @@ class ConnectionPair:
         for i in range(0, len(data), self.chunk):
             out.extend(receiver.receive_data(data[i : i + self.chunk]))
         return out
+
+
+@contextlib.asynccontextmanager
+async def running_task(
+    coro: Coroutine[Any, Any, None], name: str, *, stop_within_s: float = WAIT_S
+) -> AsyncIterator[asyncio.Task[None]]:
+    """``coro`` as a named task while the block runs; cancelled at its end and awaited (at
+    most ``stop_within_s``), so no test leaves a client or a server running behind it."""
+    task = asyncio.create_task(coro, name=name)
+    try:
+        yield task
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            async with asyncio.timeout(stop_within_s):
+                await task
