@@ -278,4 +278,17 @@ async def test_broker_outage_flight_replays_exactly_but_at_its_time_boundaries(
     # few such boundaries (the cap on, the expiries); in about one run in three one of them
     # is hit: 1 to 3 of ~1,300 setpoints differ. Steady feeds have none: the flight above
     # (test_mqtt_flight_reproduces_every_setpoint_exactly) is held to every setpoint.
-    assert s["recorded_setpoints"] - s["exact_setpoints"] <= 4
+    story = {
+        k: s.get(k)
+        for k in (
+            "exact_setpoints",
+            "recorded_setpoints",
+            "decisions_by_reason",
+            "late_intake_decisions",
+            "velocity_max_abs_diff_mps",
+            "mqtt_feeds",
+            "mqtt_bad",
+            "feed_problems",
+        )
+    }
+    assert s["recorded_setpoints"] - s["exact_setpoints"] <= 4, story
