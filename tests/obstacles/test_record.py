@@ -361,7 +361,12 @@ def test_the_daemon_records_its_mqtt_feeds_in_the_tlog_only(crossing_mqtt_flight
     payloads = [f.payload() for f in feeds]
     assert all(isinstance(p, bytes) for p in payloads)
     decoded = [decode_payload(p) for p in payloads if isinstance(p, bytes)]
-    assert [d.seq for d in decoded] == list(range(len(decoded)))  # every one, in order
+    # every one, in order: consecutive from the first the subscriber took (the publisher may
+    # have sent one or two before the companion's subscription began: QoS 0, a race of the
+    # two processes' start-up, not of the record), and the subscriber saw no gap either
+    seqs = [d.seq for d in decoded]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+    assert counters["mqtt"]["seq_gaps"] == 0
     clocks = [f.now_s for f in feeds]
     assert clocks == sorted(clocks)  # the daemon's monotonic clock
     taken = [f.taken_in for f in feeds]
