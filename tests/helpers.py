@@ -16,10 +16,17 @@ import contextlib
 from collections.abc import AsyncIterator, Callable, Coroutine
 from typing import Any
 
-from companion.link.codec import LocalProtocolError, MavlinkCodec, MavMessage
+from companion.link.codec import LocalProtocolError, MavlinkCodec, MavMessage, build_message
 from fpid_harness.ports import free_tcp_port, free_udp_port
 
-__all__ = ["WAIT_S", "ConnectionPair", "free_tcp_port", "free_udp_port", "running_task"]
+__all__ = [
+    "WAIT_S",
+    "ConnectionPair",
+    "free_tcp_port",
+    "free_udp_port",
+    "received_ack",
+    "running_task",
+]
 
 #: the bound on every wait of a test (the conditions are normally met in milliseconds)
 WAIT_S = 10.0
@@ -79,3 +86,29 @@ async def running_task(
         with contextlib.suppress(asyncio.CancelledError):
             async with asyncio.timeout(stop_within_s):
                 await task
+
+
+def received_ack(
+    command: int,
+    result: int,
+    *,
+    src: tuple[int, int],
+    target: tuple[int, int],
+    receiver: tuple[int, int],
+) -> list[MavMessage]:
+    """A COMMAND_ACK sent by ``src`` to ``target`` (0, 0: broadcast), as ``receiver``
+    decodes it off the wire."""
+    msg = build_message(
+        "COMMAND_ACK",
+        command=command,
+        result=result,
+        progress=0,
+        result_param2=0,
+        target_system=target[0],
+        target_component=target[1],
+    )
+    pair = ConnectionPair(
+        a=MavlinkCodec(system_id=src[0], component_id=src[1]),
+        b=MavlinkCodec(system_id=receiver[0], component_id=receiver[1]),
+    )
+    return pair.a_to_b(msg)

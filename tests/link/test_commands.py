@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from companion.link.codec import MavlinkCodec, MavMessage, build_message
+from companion.link.codec import MavMessage
 from companion.link.commands import (
     COMMAND_IDS,
     Command,
@@ -25,7 +25,7 @@ from companion.link.commands import (
     CommandResult,
 )
 from companion.link.engage import EngageConfig
-from tests.helpers import ConnectionPair
+from tests.helpers import received_ack
 
 AUTOPILOT = (1, 1)
 COMPANION = (1, 191)
@@ -96,20 +96,7 @@ class Rig:
         src: tuple[int, int] = AUTOPILOT,
         target: tuple[int, int] = COMPANION,
     ) -> None:
-        msg = build_message(
-            "COMMAND_ACK",
-            command=command,
-            result=result,
-            progress=0,
-            result_param2=0,
-            target_system=target[0],
-            target_component=target[1],
-        )
-        pair = ConnectionPair(
-            a=MavlinkCodec(system_id=src[0], component_id=src[1]),
-            b=MavlinkCodec(system_id=COMPANION[0], component_id=COMPANION[1]),
-        )
-        for m in pair.a_to_b(msg):
+        for m in received_ack(command, result, src=src, target=target, receiver=COMPANION):
             self.client.handle(m, now_s)
 
 

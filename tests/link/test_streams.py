@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from companion.link.codec import MavlinkCodec, MavMessage, build_message
+from companion.link.codec import MavMessage
 from companion.link.commands import CommandClient
 from companion.link.engage import EngageConfig
 from companion.link.streams import (
@@ -20,7 +20,7 @@ from companion.link.streams import (
     TelemetryStreams,
 )
 from companion.link.vehicle import AutopilotKind
-from tests.helpers import ConnectionPair
+from tests.helpers import received_ack
 
 AUTOPILOT = (1, 1)
 COMPANION = (1, 191)
@@ -74,20 +74,14 @@ class Rig:
         return [(int(m.param1), float(m.param2)) for m in self.out]
 
     def ack(self, result: int, now_s: float) -> None:
-        msg = build_message(
-            "COMMAND_ACK",
-            command=mav.MAV_CMD_SET_MESSAGE_INTERVAL,
-            result=result,
-            progress=0,
-            result_param2=0,
-            target_system=COMPANION[0],
-            target_component=COMPANION[1],
+        acks = received_ack(
+            mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+            result,
+            src=AUTOPILOT,
+            target=COMPANION,
+            receiver=COMPANION,
         )
-        pair = ConnectionPair(
-            a=MavlinkCodec(system_id=AUTOPILOT[0], component_id=AUTOPILOT[1]),
-            b=MavlinkCodec(system_id=COMPANION[0], component_id=COMPANION[1]),
-        )
-        for m in pair.a_to_b(msg):
+        for m in acks:
             self.commands.handle(m, now_s)
 
 
